@@ -1,0 +1,186 @@
+"""Joint distribution over the skip length k and the action a conditioned on it."""
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import (
+    CategoricalDistribution,
+    DiagGaussianDistribution,
+    Distribution,
+    MultiCategoricalDistribution,
+)
+from torch import nn
+
+
+def split_composite_space(action_space: spaces.Space) -> tuple[int, spaces.Space]:
+    """
+    Recover the largest skip length K and the (flat) inner action space from a composite action space
+    built by :func:`sb3_lazyact.common.wrappers.composite_action_space`.
+
+    :param action_space: Composite action space (skip length first)
+    :return: ``(max_skip, inner_space)``; the inner space is ``MultiDiscrete`` or ``Box``
+    """
+    if isinstance(action_space, spaces.MultiDiscrete) and action_space.nvec.ndim == 1 and len(action_space.nvec) >= 2:
+        return int(action_space.nvec[0]) - 1, spaces.MultiDiscrete(action_space.nvec[1:])
+    if isinstance(action_space, spaces.Box) and len(action_space.shape) == 1 and action_space.shape[0] >= 2:
+        max_skip = float(action_space.high[0])
+        if action_space.low[0] != 0.0 or not max_skip.is_integer():
+            raise ValueError(f"not a LazyAct composite Box action space (skip coordinate bounds): {action_space}")
+        return int(max_skip), spaces.Box(action_space.low[1:], action_space.high[1:], dtype=action_space.dtype)
+    raise ValueError(
+        f"not a LazyAct composite action space: {action_space}. Wrap the env with LazyActWrapper "
+        "(or build it with sb3_lazyact.make_lazy_vec_env)"
+    )
+
+
+def make_inner_distribution(inner_space: spaces.Space) -> Distribution:
+    """
+    SB3 distribution of the inner action.
+
+    :param inner_space: Flat inner space from :func:`split_composite_space`
+    :return: ``CategoricalDistribution``, ``MultiCategoricalDistribution`` or ``DiagGaussianDistribution``
+    """
+    if isinstance(inner_space, spaces.MultiDiscrete):
+        if len(inner_space.nvec) == 1:
+            return CategoricalDistribution(int(inner_space.nvec[0]))
+        return MultiCategoricalDistribution([int(n) for n in inner_space.nvec])
+    assert isinstance(inner_space, spaces.Box)
+    return DiagGaussianDistribution(int(inner_space.shape[0]))
+
+
+class SkipActionDistribution:
+    """
+    ``pi(k, a | s) = pi_k(k | s) * pi_a(a | s, k)``: a categorical skip length over ``{0..K}`` and an SB3
+    action distribution whose parameters come from ``action_net([latent, onehot(k)])``.
+
+    Actions are flat tensors ``[k, *a]`` (``long`` for discrete inner actions, ``float`` for ``Box``).
+
+    :param max_skip: Largest skip length K
+    :param inner_space: Flat inner action space
+    :param action_net: Linear layer from ``latent_dim + K + 1`` to the action parameters
+    :param log_std: Log standard deviation (``Box`` only)
+    :param condition_on_skip: Feed ``onehot(k)`` to ``action_net``; if False, ``action_net`` takes the latent
+        alone and the action does not depend on k
+    """
+
+    def __init__(
+        self,
+        max_skip: int,
+        inner_space: spaces.Space,
+        action_net: nn.Module,
+        log_std: nn.Parameter | None = None,
+        condition_on_skip: bool = True,
+    ) -> None:
+        self.max_skip = max_skip
+        self.condition_on_skip = condition_on_skip
+        self.inner_space = inner_space
+        self.action_net = action_net
+        self.log_std = log_std
+        self.is_continuous = isinstance(inner_space, spaces.Box)
+        self.skip_distribution = CategoricalDistribution(max_skip + 1)
+        self.latent_pi: th.Tensor | None = None
+
+    def proba_distribution(self, skip_logits: th.Tensor, latent_pi: th.Tensor) -> "SkipActionDistribution":
+        """
+        Set the parameters.
+
+        :param skip_logits: Logits of the skip length, shape ``(batch, K + 1)``
+        :param latent_pi: Actor latent, shape ``(batch, latent_dim)``
+        :return: self
+        """
+        self.skip_distribution.proba_distribution(action_logits=skip_logits)
+        self.latent_pi = latent_pi
+        return self
+
+    def action_distribution(self, skips: th.Tensor) -> Distribution:
+        """
+        The action distribution conditioned on the skip lengths.
+
+        :param skips: Skip lengths, shape ``(batch,)``, integer
+        :return: A fresh SB3 distribution with its parameters set
+        """
+        assert self.latent_pi is not None, "call proba_distribution() first"
+        if self.condition_on_skip:
+            one_hot = nn.functional.one_hot(skips.long(), self.max_skip + 1).to(self.latent_pi.dtype)
+            params = self.action_net(th.cat([self.latent_pi, one_hot], dim=1))
+        else:
+            params = self.action_net(self.latent_pi)
+        distribution = make_inner_distribution(self.inner_space)
+        if self.is_continuous:
+            return distribution.proba_distribution(params, self.log_std)
+        return distribution.proba_distribution(action_logits=params)
+
+    def split(self, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Split flat actions into skip lengths and inner actions in the form SB3's distributions expect.
+
+        :param actions: Flat actions, shape ``(batch, 1 + action_dim)``
+        :return: ``(skips, inner_actions)``
+        """
+        skips = th.round(actions[:, 0]).long()
+        inner = actions[:, 1:]
+        if not self.is_continuous:
+            inner = inner.long()
+            if len(self.inner_space.nvec) == 1:
+                inner = inner[:, 0]
+        return skips, inner
+
+    def join(self, skips: th.Tensor, inner_actions: th.Tensor) -> th.Tensor:
+        """
+        Inverse of :meth:`split`.
+
+        :param skips: Skip lengths, shape ``(batch,)``
+        :param inner_actions: Inner actions as returned by the SB3 distribution
+        :return: Flat actions
+        """
+        inner = inner_actions.reshape(len(skips), -1)
+        return th.cat([skips.reshape(-1, 1).to(inner.dtype), inner], dim=1)
+
+    def get_actions(self, deterministic: bool = False) -> th.Tensor:
+        """
+        Sample (or take the mode of) k, then a given k.
+
+        :param deterministic: Mode instead of sampling
+        :return: Flat actions
+        """
+        skips = self.skip_distribution.get_actions(deterministic=deterministic)
+        inner = self.action_distribution(skips).get_actions(deterministic=deterministic)
+        return self.join(skips, inner)
+
+    def log_prob_and_entropy(self, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        Joint log-probability and the two entropies, evaluated at the given skip lengths.
+
+        :param actions: Flat actions
+        :return: ``log pi(k, a | s)``, ``H(pi_k(. | s))`` and ``H(pi_a(. | s, k))``
+        """
+        skips, inner = self.split(actions)
+        action_distribution = self.action_distribution(skips)
+        log_prob = self.skip_distribution.log_prob(skips) + action_distribution.log_prob(inner)
+        return log_prob, self.skip_distribution.entropy(), action_distribution.entropy()
+
+    def log_prob(self, actions: th.Tensor) -> th.Tensor:
+        """
+        :param actions: Flat actions
+        :return: Joint log-probability ``log pi_k(k | s) + log pi_a(a | s, k)``
+        """
+        return self.log_prob_and_entropy(actions)[0]
+
+    def entropy(self) -> th.Tensor:
+        """
+        Exact joint entropy ``H(k) + sum_k pi_k(k) H(a | k)``.
+
+        :return: Entropy per batch element
+        """
+        skip_probs = self.skip_distribution.distribution.probs
+        batch_size = skip_probs.shape[0]
+        conditional = []
+        for skip in range(self.max_skip + 1):
+            skips = th.full((batch_size,), skip, dtype=th.long, device=skip_probs.device)
+            conditional.append(self.action_distribution(skips).entropy())
+        return self.skip_distribution.entropy() + (skip_probs * th.stack(conditional, dim=1)).sum(dim=1)
+
+    def skip_mode(self) -> th.Tensor:
+        """
+        :return: The most likely skip length per batch element
+        """
+        return self.skip_distribution.mode()

@@ -1,0 +1,162 @@
+"""The Lagrange multiplier that enforces the skip-ratio constraint, as an SB3 callback."""
+
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_lazyact.common.wrappers import LAZYACT_INFO_KEY
+
+
+def skip_ratio(primitive_steps: np.ndarray | list[int]) -> float:
+    """
+    Skip ratio of a batch of decisions: ``sum(n_t - 1) / sum(n_t)``, n_t the primitive steps of decision t.
+
+    :param primitive_steps: Primitive steps executed by each decision
+    :return: The fraction of primitive states at which no network ran (0.0 for an empty batch)
+    """
+    steps = np.asarray(primitive_steps, dtype=np.int64)
+    total = int(steps.sum())
+    if total == 0:
+        return 0.0
+    return float((total - len(steps)) / total)
+
+
+def check_target_skip_ratio(target_skip_ratio: Any, max_skip: int) -> float:
+    """
+    Validate the skip-ratio target eps: it must be in ``[0, K / (K + 1))`` (K / (K + 1) is the ceiling).
+
+    :param target_skip_ratio: Value given by the user
+    :param max_skip: Largest skip length K
+    :return: The target as a float
+    """
+    ceiling = max_skip / (max_skip + 1)
+    if (
+        isinstance(target_skip_ratio, bool)
+        or not isinstance(target_skip_ratio, (int, float, np.floating))
+        or not (0.0 <= target_skip_ratio < ceiling or target_skip_ratio == 0.0)
+    ):
+        raise ValueError(
+            f"target_skip_ratio must be a float in [0, max_skip / (max_skip + 1)) = [0, {ceiling:.4g}) "
+            f"for max_skip={max_skip}, got {target_skip_ratio!r}"
+        )
+    return float(target_skip_ratio)
+
+
+class LagrangianCallback(BaseCallback):
+    """
+    Dual ascent on the multiplier alpha of the constraint ``skip_ratio >= target_skip_ratio``:
+
+    ``alpha <- max(0, alpha + alpha_lr * (target_skip_ratio - SR))``
+
+    applied once per ``update_interval`` optimiser (gradient) steps of the algorithm, SR being the
+    skip ratio of the decisions collected since the previous adjustment. The check runs at the start of
+    each rollout, after the previous ``train()``; if several intervals elapsed, the rule is applied once per
+    interval with the same SR. Its state (alpha and all counters) is saved with the model.
+
+    :param target_skip_ratio: eps, the skip ratio to reach at least
+    :param alpha_lr: eta, the step size of the multiplier
+    :param update_interval: Gradient steps between two adjustments (the paper: 100)
+    :param initial_alpha: Starting value of alpha
+    :param verbose: Verbosity level
+    """
+
+    def __init__(
+        self,
+        target_skip_ratio: float,
+        alpha_lr: float = 0.05,
+        update_interval: int = 100,
+        initial_alpha: float = 0.0,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        if isinstance(target_skip_ratio, bool) or not isinstance(target_skip_ratio, (int, float)) or not 0.0 <= target_skip_ratio < 1.0:
+            raise ValueError(f"target_skip_ratio must be a float in [0, 1), got {target_skip_ratio!r}")
+        if isinstance(alpha_lr, bool) or not isinstance(alpha_lr, (int, float)) or not alpha_lr >= 0:
+            raise ValueError(f"alpha_lr must be a float >= 0, got {alpha_lr!r}")
+        if isinstance(update_interval, bool) or not isinstance(update_interval, (int, np.integer)) or update_interval < 1:
+            raise ValueError(f"alpha_update_interval must be an int >= 1 (gradient steps), got {update_interval!r}")
+        if isinstance(initial_alpha, bool) or not isinstance(initial_alpha, (int, float)) or not initial_alpha >= 0:
+            raise ValueError(f"initial_alpha must be a float >= 0, got {initial_alpha!r}")
+        self.target_skip_ratio = float(target_skip_ratio)
+        self.alpha_lr = float(alpha_lr)
+        self.update_interval = int(update_interval)
+        self.alpha = float(initial_alpha)
+        # Number of adjustments applied so far
+        self.n_adjustments = 0
+        # Decisions and primitive steps since the previous adjustment
+        self.window_decisions = 0
+        self.window_steps = 0
+        # Skip ratio used by the last adjustment
+        self.last_skip_ratio = float("nan")
+
+    def record(self, primitive_steps: np.ndarray | list[int]) -> None:
+        """
+        Count decisions into the current measurement window.
+
+        :param primitive_steps: Primitive steps executed by each decision
+        """
+        steps = np.asarray(primitive_steps, dtype=np.int64)
+        self.window_decisions += len(steps)
+        self.window_steps += int(steps.sum())
+
+    @property
+    def window_skip_ratio(self) -> float:
+        """Skip ratio of the decisions since the previous adjustment."""
+        if self.window_steps == 0:
+            return 0.0
+        return (self.window_steps - self.window_decisions) / self.window_steps
+
+    def update_alpha(self, measured_skip_ratio: float) -> float:
+        """
+        One application of the update rule.
+
+        :param measured_skip_ratio: SR
+        :return: The new alpha
+        """
+        self.alpha = max(0.0, self.alpha + self.alpha_lr * (self.target_skip_ratio - measured_skip_ratio))
+        return self.alpha
+
+    def maybe_update(self, gradient_steps: int) -> bool:
+        """
+        Apply the rule once per ``update_interval`` gradient steps elapsed since the last adjustment.
+
+        :param gradient_steps: Total gradient steps of the algorithm so far
+        :return: Whether alpha was adjusted
+        """
+        due = gradient_steps // self.update_interval - self.n_adjustments
+        if due <= 0 or self.window_steps == 0:
+            return False
+        measured = self.window_skip_ratio
+        for _ in range(due):
+            self.update_alpha(measured)
+        self.n_adjustments += due
+        self.last_skip_ratio = measured
+        self.window_decisions = 0
+        self.window_steps = 0
+        if self.verbose >= 1:
+            print(f"LagrangianCallback: skip ratio {measured:.3f} (target {self.target_skip_ratio}), alpha -> {self.alpha:.4f}")
+        return True
+
+    def _on_step(self) -> bool:
+        infos = self.locals.get("infos", [])
+        self.record([info[LAZYACT_INFO_KEY]["steps"] for info in infos if LAZYACT_INFO_KEY in info])
+        return True
+
+    def _on_rollout_start(self) -> None:
+        if self.maybe_update(int(getattr(self.model, "_n_gradient_steps", 0))):
+            self.logger.record("lazyact/alpha_skip_ratio", self.last_skip_ratio)
+        self.logger.record("lazyact/alpha", self.alpha)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Save the multiplier's state, not the references to the model and its environment
+        state = self.__dict__.copy()
+        for name in ("model", "locals", "globals", "parent"):
+            state.pop(name, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.locals = {}
+        self.globals = {}
+        self.parent = None

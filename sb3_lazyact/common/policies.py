@@ -1,0 +1,264 @@
+"""Actor-critic policy with a skip head, an action head conditioned on the skip, and reward / cost critics."""
+
+from functools import partial
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import (
+    BaseFeaturesExtractor,
+    CombinedExtractor,
+    FlattenExtractor,
+    NatureCNN,
+)
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_lazyact.common.distributions import SkipActionDistribution, make_inner_distribution, split_composite_space
+
+
+def no_skip_bias(max_skip: int, no_skip_prob: float) -> th.Tensor:
+    """
+    Bias of the skip head such that (with zero weights) ``P(k = 0) = no_skip_prob`` and the rest is uniform.
+
+    :param max_skip: Largest skip length K
+    :param no_skip_prob: Probability of ``k = 0``, in (0, 1)
+    :return: Bias vector of length ``K + 1``
+    """
+    if not 0.0 < no_skip_prob < 1.0:
+        raise ValueError(f"initial_no_skip_prob must be in (0, 1), got {no_skip_prob!r}")
+    bias = th.zeros(max_skip + 1)
+    if max_skip > 0:
+        bias[0] = float(np.log(no_skip_prob * max_skip / (1.0 - no_skip_prob)))
+    return bias
+
+
+class LazyActorCriticPolicy(ActorCriticPolicy):
+    """
+    LazyAct policy: SB3's features extractor and MLP extractor, then
+
+    - ``skip_net``: ``Linear(latent_pi -> K + 1)``, the skip-length logits (on detached latents by default,
+      as the LazyAct authors do, so the skip head does not reshape the shared features);
+    - ``action_net``: ``Linear(latent_pi + K + 1 -> action parameters)``, the action conditioned on
+      ``onehot(k)``;
+    - ``value_net`` (reward V) and ``cost_value_net`` (cost C), both ``Linear(latent_vf -> 1)``.
+
+    The action space is the composite (flat) space of :class:`sb3_lazyact.LazyActWrapper`; K and the
+    inner action space are read from it.
+
+    :param observation_space: Observation space
+    :param action_space: Composite action space
+    :param lr_schedule: Learning rate schedule
+    :param detach_skip_features: Stop the skip head's gradient at the actor latent
+    :param initial_no_skip_prob: If set, initialise the skip head to choose ``k = 0`` with this probability
+        (zero weights, biased logits); None keeps SB3's orthogonal init (nearly uniform over k, which
+        already skips about ``K / 2 / (K / 2 + 1)`` of the states)
+    :param condition_action_on_skip: Feed ``onehot(k)`` to the action head (the LazyAct authors' design); False
+        makes the action independent of k
+    :param kwargs: The other arguments of SB3's ``ActorCriticPolicy``
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.Tanh,
+        ortho_init: bool = True,
+        use_sde: bool = False,
+        log_std_init: float = 0.0,
+        full_std: bool = True,
+        use_expln: bool = False,
+        squash_output: bool = False,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        share_features_extractor: bool = True,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        detach_skip_features: bool = True,
+        initial_no_skip_prob: float | None = None,
+        condition_action_on_skip: bool = True,
+    ) -> None:
+        if use_sde:
+            raise ValueError("use_sde=True is not supported by LazyAct policies, got use_sde=True")
+        self.max_skip, self.inner_action_space = split_composite_space(action_space)
+        self.detach_skip_features = detach_skip_features
+        self.initial_no_skip_prob = initial_no_skip_prob
+        self.condition_action_on_skip = condition_action_on_skip
+        if initial_no_skip_prob is not None:
+            no_skip_bias(self.max_skip, initial_no_skip_prob)  # validates early
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            ortho_init=ortho_init,
+            use_sde=False,
+            log_std_init=log_std_init,
+            full_std=full_std,
+            use_expln=use_expln,
+            squash_output=squash_output,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            share_features_extractor=share_features_extractor,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                share_features_extractor=self.share_features_extractor,
+                normalize_images=self.normalize_images,
+                detach_skip_features=self.detach_skip_features,
+                initial_no_skip_prob=self.initial_no_skip_prob,
+                condition_action_on_skip=self.condition_action_on_skip,
+            )
+        )
+        return data
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        """
+        Create the networks and the optimizer.
+
+        :param lr_schedule: Learning rate schedule
+        """
+        self._build_mlp_extractor()
+        latent_dim_pi = self.mlp_extractor.latent_dim_pi
+        n_skips = self.max_skip + 1
+        action_input_dim = latent_dim_pi + (n_skips if self.condition_action_on_skip else 0)
+
+        self.action_dist = make_inner_distribution(self.inner_action_space)
+        self.skip_net = nn.Linear(latent_dim_pi, n_skips)
+        self.log_std: nn.Parameter | None = None
+        if self.lazy_distribution_is_continuous:
+            self.action_net, self.log_std = self.action_dist.proba_distribution_net(
+                latent_dim=action_input_dim, log_std_init=self.log_std_init
+            )
+        else:
+            self.action_net = self.action_dist.proba_distribution_net(latent_dim=action_input_dim)
+        self.value_net = nn.Linear(self.mlp_extractor.latent_dim_vf, 1)
+        self.cost_value_net = nn.Linear(self.mlp_extractor.latent_dim_vf, 1)
+
+        if self.ortho_init:
+            module_gains = {
+                self.features_extractor: np.sqrt(2),
+                self.mlp_extractor: np.sqrt(2),
+                self.action_net: 0.01,
+                self.skip_net: 0.01,
+                self.value_net: 1,
+                self.cost_value_net: 1,
+            }
+            if not self.share_features_extractor:
+                del module_gains[self.features_extractor]
+                module_gains[self.pi_features_extractor] = np.sqrt(2)
+                module_gains[self.vf_features_extractor] = np.sqrt(2)
+            for module, gain in module_gains.items():
+                module.apply(partial(self.init_weights, gain=gain))
+        if self.initial_no_skip_prob is not None:
+            with th.no_grad():
+                self.skip_net.weight.zero_()
+                self.skip_net.bias.copy_(no_skip_bias(self.max_skip, self.initial_no_skip_prob))
+
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+
+    @property
+    def lazy_distribution_is_continuous(self) -> bool:
+        """Whether the inner action is continuous (``Box``)."""
+        return isinstance(self.inner_action_space, spaces.Box)
+
+    def _latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        features = self.extract_features(obs)
+        if self.share_features_extractor:
+            return self.mlp_extractor(features)
+        pi_features, vf_features = features
+        return self.mlp_extractor.forward_actor(pi_features), self.mlp_extractor.forward_critic(vf_features)
+
+    def _distribution_from_latent(self, latent_pi: th.Tensor) -> SkipActionDistribution:
+        skip_input = latent_pi.detach() if self.detach_skip_features else latent_pi
+        distribution = SkipActionDistribution(
+            self.max_skip, self.inner_action_space, self.action_net, self.log_std, self.condition_action_on_skip
+        )
+        return distribution.proba_distribution(self.skip_net(skip_input), latent_pi)
+
+    def forward(  # type: ignore[override]
+        self, obs: PyTorchObs, deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """
+        Forward pass in all the networks.
+
+        :param obs: Observation
+        :param deterministic: Whether to sample or use deterministic actions
+        :return: flat actions ``[k, *a]``, reward values, cost values, joint log-probability
+        """
+        latent_pi, latent_vf = self._latents(obs)
+        distribution = self._distribution_from_latent(latent_pi)
+        actions = distribution.get_actions(deterministic=deterministic)
+        log_prob = distribution.log_prob(actions)
+        return actions, self.value_net(latent_vf), self.cost_value_net(latent_vf), log_prob
+
+    def evaluate_actions(  # type: ignore[override]
+        self, obs: PyTorchObs, actions: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """
+        Evaluate flat actions under the current policy.
+
+        :param obs: Observation
+        :param actions: Flat actions ``[k, *a]``
+        :return: reward values, cost values, joint log-probability, skip entropy, action entropy (at k)
+        """
+        latent_pi, latent_vf = self._latents(obs)
+        distribution = self._distribution_from_latent(latent_pi)
+        log_prob, skip_entropy, action_entropy = distribution.log_prob_and_entropy(actions)
+        return self.value_net(latent_vf), self.cost_value_net(latent_vf), log_prob, skip_entropy, action_entropy
+
+    def get_distribution(self, obs: PyTorchObs) -> SkipActionDistribution:  # type: ignore[override]
+        """
+        :param obs: Observation
+        :return: The joint skip/action distribution
+        """
+        features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
+        return self._distribution_from_latent(self.mlp_extractor.forward_actor(features))
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self.get_distribution(observation).get_actions(deterministic=deterministic)
+
+    def predict_cost_values(self, obs: PyTorchObs) -> th.Tensor:
+        """
+        :param obs: Observation
+        :return: Estimated cost values C(s)
+        """
+        features = super(ActorCriticPolicy, self).extract_features(obs, self.vf_features_extractor)
+        return self.cost_value_net(self.mlp_extractor.forward_critic(features))
+
+    def predict_values_and_costs(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        """
+        :param obs: Observation
+        :return: Estimated reward values V(s) and cost values C(s)
+        """
+        features = super(ActorCriticPolicy, self).extract_features(obs, self.vf_features_extractor)
+        latent_vf = self.mlp_extractor.forward_critic(features)
+        return self.value_net(latent_vf), self.cost_value_net(latent_vf)
+
+
+class LazyActorCriticCnnPolicy(LazyActorCriticPolicy):
+    """:class:`LazyActorCriticPolicy` with SB3's ``NatureCNN`` features extractor by default."""
+
+    def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN, **kwargs: Any) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+class LazyMultiInputActorCriticPolicy(LazyActorCriticPolicy):
+    """:class:`LazyActorCriticPolicy` with SB3's ``CombinedExtractor`` (Dict observations) by default."""
+
+    def __init__(
+        self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor, **kwargs: Any
+    ) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)

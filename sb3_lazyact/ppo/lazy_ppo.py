@@ -1,0 +1,765 @@
+"""LazyPPO: PPO that learns when it may skip running its network (LazyAct, Zhang et al. 2025)."""
+
+import warnings
+from typing import Any, ClassVar, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import (
+    ActorCriticCnnPolicy,
+    ActorCriticPolicy,
+    BasePolicy,
+    MultiInputActorCriticPolicy,
+)
+from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import FloatSchedule, explained_variance, obs_as_tensor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from torch.nn import functional as F
+
+from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
+from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, skip_ratio
+from sb3_lazyact.common.policies import LazyActorCriticPolicy
+from sb3_lazyact.common.wrappers import (
+    LAZYACT_INFO_KEY,
+    LazyActWrapper,
+    check_gamma,
+    check_max_skip,
+    composite_action_space,
+)
+from sb3_lazyact.ppo.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+
+SelfLazyPPO = TypeVar("SelfLazyPPO", bound="LazyPPO")
+
+COST_TYPES = ("ratio", "constant")
+COST_HORIZONS = ("myopic", "discounted")
+TRAINABLE_CHOICES = ("all", "heads")
+_PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
+    ActorCriticPolicy: "MlpPolicy",
+    ActorCriticCnnPolicy: "CnnPolicy",
+    MultiInputActorCriticPolicy: "MultiInputPolicy",
+}
+
+
+class PrimitiveStepProgressBar(ProgressBarCallback):
+    """SB3's progress bar, advanced by the primitive steps each decision executed."""
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        self._last_num_timesteps = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        self.pbar.update(self.model.num_timesteps - self._last_num_timesteps)
+        self._last_num_timesteps = self.model.num_timesteps
+        return True
+
+
+def _unwrapped_description(env: VecEnv) -> str:
+    return (
+        "every env of the VecEnv must be wrapped in LazyActWrapper (Monitor inside it). Build one with "
+        "sb3_lazyact.make_lazy_vec_env(env_id, n_envs=..., max_skip=..., gamma=...), or wrap each env as "
+        "LazyActWrapper(Monitor(gym.make(env_id)), max_skip=..., gamma=...) before vectorising"
+    )
+
+
+class LazyPPO(OnPolicyAlgorithm):
+    """
+    Proximal Policy Optimization with LazyAct: at each decision state the policy picks a skip length
+    ``k in {0..max_skip}`` and an action conditioned on it; the action is repeated ``k + 1`` times and no
+    network runs on the ``k`` states in between. A Lagrange multiplier alpha (see
+    :class:`sb3_lazyact.LagrangianCallback`) enforces ``skip_ratio >= target_skip_ratio``.
+
+    Paper: Zhang, Chen, Deng, Feng, "LazyAct", PLoS ONE 20(2): e0318778 (2025).
+
+    Units: ``total_timesteps`` (``learn``) and ``num_timesteps`` count primitive environment steps, as in
+    plain PPO. ``n_steps`` counts *decisions* per env per rollout (each decision spans 1 to
+    ``max_skip + 1`` primitive steps). ``_num_decisions`` counts decisions (network inferences).
+
+    :param policy: The policy model to use (MlpPolicy, CnnPolicy, MultiInputPolicy)
+    :param env: Env id, gymnasium env or VecEnv. An id or a plain env is wrapped for you
+        (``Monitor`` inside :class:`sb3_lazyact.LazyActWrapper`, with ``max_skip`` and ``gamma``); a VecEnv
+        must already be made of LazyAct-wrapped envs (:func:`sb3_lazyact.make_lazy_vec_env`).
+    :param max_skip: K, the largest skip length
+    :param target_skip_ratio: eps, the skip ratio to reach at least, in ``[0, K / (K + 1))``. 0 makes
+        training unconstrained (alpha stays 0).
+    :param alpha_lr: eta, the step size of the multiplier
+    :param alpha_update_interval: Gradient steps between two multiplier adjustments (the paper: 100)
+    :param initial_alpha: Starting value of alpha
+    :param cost_type: ``"ratio"``: cost per decision ``1 - (1 - eps) * n`` (zero on average exactly at the
+        target, neutral to episode length); ``"constant"``: 1 per decision (the authors' form)
+    :param cost_horizon: ``"discounted"``: the cost critic sums future decision costs with ``gamma^n``, like the
+        reward critic; ``"myopic"``: each decision is charged only its own cost (cost advantage
+        ``c_t - C(s_t)``), so ending an episode never saves cost
+    :param lagrangian_callback: Your own multiplier callback; by default one is built from the arguments above
+    :param skip_ent_coef: Entropy coefficient of the skip distribution
+    :param cost_vf_coef: Coefficient of the cost-critic loss
+    :param trainable: ``"all"`` trains every parameter; ``"heads"`` only the skip head, the action head
+        (and ``log_std``), the reward and the cost value heads, freezing the features extractor and the MLP
+        extractor (used to fine-tune a pre-trained PPO, see :meth:`from_ppo`)
+    (the other parameters are those of SB3's ``PPO``; ``n_steps`` counts decisions)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {  # type: ignore[assignment]
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: LazyActorCriticPolicy  # type: ignore[assignment]
+    rollout_buffer: LazyRolloutBuffer  # type: ignore[assignment]
+
+    def __init__(
+        self,
+        policy: str | type[LazyActorCriticPolicy],
+        env: GymEnv | str,
+        max_skip: int = 9,
+        target_skip_ratio: float = 0.0,
+        alpha_lr: float = 0.05,
+        alpha_update_interval: int = 100,
+        initial_alpha: float = 0.0,
+        cost_type: str = "ratio",
+        cost_horizon: str = "myopic",
+        lagrangian_callback: LagrangianCallback | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        n_steps: int = 512,
+        batch_size: int = 64,
+        n_epochs: int = 10,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        clip_range: float | Schedule = 0.2,
+        clip_range_vf: float | Schedule | None = None,
+        normalize_advantage: bool = True,
+        ent_coef: float = 0.0,
+        skip_ent_coef: float = 0.0,
+        vf_coef: float = 0.5,
+        cost_vf_coef: float = 0.5,
+        max_grad_norm: float = 0.5,
+        target_kl: float | None = None,
+        trainable: str = "all",
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        self.max_skip = check_max_skip(max_skip)
+        gamma = check_gamma(gamma)
+        if cost_type not in COST_TYPES:
+            raise ValueError(f"cost_type must be one of {COST_TYPES}, got {cost_type!r}")
+        if cost_horizon not in COST_HORIZONS:
+            raise ValueError(f"cost_horizon must be one of {COST_HORIZONS}, got {cost_horizon!r}")
+        if trainable not in TRAINABLE_CHOICES:
+            raise ValueError(f"trainable must be one of {TRAINABLE_CHOICES}, got {trainable!r}")
+        if lagrangian_callback is None:
+            check_target_skip_ratio(target_skip_ratio, self.max_skip)
+            lagrangian_callback = LagrangianCallback(
+                target_skip_ratio=target_skip_ratio,
+                alpha_lr=alpha_lr,
+                update_interval=alpha_update_interval,
+                initial_alpha=initial_alpha,
+            )
+        elif not isinstance(lagrangian_callback, LagrangianCallback):
+            raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
+        else:
+            check_target_skip_ratio(lagrangian_callback.target_skip_ratio, self.max_skip)
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 2:
+            raise ValueError(f"batch_size must be an int > 1, got {batch_size!r}")
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
+            raise ValueError(f"n_steps must be an int >= 1 (decisions per env per rollout), got {n_steps!r}")
+        self.lagrangian_callback = lagrangian_callback
+        self.cost_type = cost_type
+        self.cost_horizon = cost_horizon
+        self.trainable = trainable
+        self.skip_ent_coef = skip_ent_coef
+        self.cost_vf_coef = cost_vf_coef
+        self._n_gradient_steps = 0
+        self._num_decisions = 0
+
+        if env is not None and _init_setup_model:
+            env = self.make_lazy_env(env, self.max_skip, gamma)
+
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            ent_coef=ent_coef,
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,
+            use_sde=False,
+            sde_sample_freq=-1,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            _init_setup_model=False,
+            supported_action_spaces=(spaces.MultiDiscrete, spaces.Box),
+        )
+        self.batch_size = batch_size
+        self.n_epochs = n_epochs
+        self.clip_range = clip_range
+        self.clip_range_vf = clip_range_vf
+        self.normalize_advantage = normalize_advantage
+        self.target_kl = target_kl
+        if self.env is not None:
+            buffer_size = self.env.num_envs * self.n_steps
+            if buffer_size % batch_size > 0:
+                warnings.warn(
+                    f"You have specified a mini-batch size of {batch_size}, but the rollout buffer holds "
+                    f"n_steps * n_envs = {buffer_size} decisions: the last mini-batch of each epoch is truncated."
+                )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ environment handling
+    @staticmethod
+    def make_lazy_env(env: GymEnv | str, max_skip: int, gamma: float) -> VecEnv:
+        """
+        Return a VecEnv of LazyAct-wrapped envs: an id or a plain env is wrapped (``Monitor`` inside
+        ``LazyActWrapper``); a VecEnv or an already wrapped env is checked against ``max_skip`` and ``gamma``.
+
+        :param env: Env id, gymnasium env or VecEnv
+        :param max_skip: Expected K
+        :param gamma: Expected discount inside a decision
+        :return: A VecEnv ready for LazyPPO
+        """
+        if isinstance(env, str):
+            env = gym.make(env)
+        if not isinstance(env, VecEnv):
+            if not isinstance(env, gym.Env):
+                raise TypeError(f"env must be an env id, a gymnasium.Env or a VecEnv, got {type(env).__name__}")
+            if not is_wrapped(env, LazyActWrapper):
+                if not is_wrapped(env, Monitor):
+                    env = Monitor(env)
+                env = LazyActWrapper(env, max_skip=max_skip, gamma=gamma)
+            wrapped_env = env
+            env = DummyVecEnv([lambda: wrapped_env])
+        LazyPPO.check_lazy_vec_env(env, max_skip, gamma)
+        return env
+
+    @staticmethod
+    def check_lazy_vec_env(env: VecEnv, max_skip: int, gamma: float) -> None:
+        """
+        Check that every env of ``env`` is wrapped in a LazyActWrapper with this ``max_skip`` and ``gamma``.
+
+        :param env: The VecEnv
+        :param max_skip: Expected K
+        :param gamma: Expected discount inside a decision
+        :raises ValueError: naming the mismatch and how to build the right env
+        """
+        wrapped = env.env_is_wrapped(LazyActWrapper)
+        if not all(wrapped):
+            raise ValueError(f"env is a {type(env).__name__} whose envs are not all LazyAct-wrapped: " + _unwrapped_description(env))
+        env_skips = env.get_attr("max_skip")
+        if any(k != max_skip for k in env_skips):
+            raise ValueError(
+                f"max_skip mismatch: the model has max_skip={max_skip} but the env's LazyActWrapper has "
+                f"max_skip={sorted(set(env_skips))}; build the env with the model's max_skip"
+            )
+        env_gammas = env.get_attr("gamma")
+        if any(not np.isclose(g, gamma) for g in env_gammas):
+            raise ValueError(
+                f"gamma mismatch: the model has gamma={gamma} but the env's LazyActWrapper discounts rewards inside a "
+                f"decision with gamma={sorted(set(env_gammas))}; build the env with the model's gamma"
+            )
+
+    def _wrap_env_for_model(self, env: GymEnv) -> VecEnv:
+        return self.make_lazy_env(env, self.max_skip, self.gamma)
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """
+        Set a new environment (wrapped for LazyAct if needed, see :meth:`make_lazy_env`).
+
+        :param env: The environment
+        :param force_reset: Force a reset before the next ``learn``
+        """
+        super().set_env(self._wrap_env_for_model(env), force_reset=force_reset)
+
+    # ------------------------------------------------------------------ model
+    def _setup_model(self) -> None:
+        if self.env is not None:
+            self.check_lazy_vec_env(self.env, self.max_skip, self.gamma)
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        buffer_cls = LazyDictRolloutBuffer if isinstance(self.observation_space, spaces.Dict) else LazyRolloutBuffer
+        self.rollout_buffer = buffer_cls(  # type: ignore[assignment]
+            self.n_steps,
+            self.observation_space,  # type: ignore[arg-type]
+            self.action_space,
+            device=self.device,
+            gamma=self.gamma,
+            gae_lambda=self.gae_lambda,
+            n_envs=self.n_envs,
+        )
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
+        )
+        if not isinstance(self.policy, LazyActorCriticPolicy):
+            raise TypeError(f"policy must be a LazyActorCriticPolicy, got {type(self.policy).__name__}")
+        if self.policy.max_skip != self.max_skip:
+            raise ValueError(
+                f"max_skip mismatch: the model has max_skip={self.max_skip} but its action space {self.action_space} "
+                f"encodes max_skip={self.policy.max_skip}"
+            )
+        self.policy = self.policy.to(self.device)
+        self._apply_trainable()
+        self.clip_range = FloatSchedule(self.clip_range)
+        if self.clip_range_vf is not None:
+            if isinstance(self.clip_range_vf, (float, int)) and self.clip_range_vf <= 0:
+                raise ValueError(f"clip_range_vf must be positive or None, got {self.clip_range_vf}")
+            self.clip_range_vf = FloatSchedule(self.clip_range_vf)
+
+    def trainable_parameters(self) -> list[th.nn.Parameter]:
+        """
+        :return: The parameters the optimiser updates (see ``trainable``)
+        """
+        if self.trainable == "all":
+            return list(self.policy.parameters())
+        heads = [self.policy.skip_net, self.policy.action_net, self.policy.value_net, self.policy.cost_value_net]
+        params = [p for head in heads for p in head.parameters()]
+        if self.policy.log_std is not None:
+            params.append(self.policy.log_std)
+        return params
+
+    def _apply_trainable(self) -> None:
+        trainable = {id(p) for p in self.trainable_parameters()}
+        for param in self.policy.parameters():
+            param.requires_grad_(id(param) in trainable)
+        self.policy.optimizer = self.policy.optimizer_class(  # type: ignore[call-arg]
+            self.trainable_parameters(), lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
+        )
+
+    @property
+    def alpha(self) -> float:
+        """The current Lagrange multiplier."""
+        return self.lagrangian_callback.alpha
+
+    @property
+    def target_skip_ratio(self) -> float:
+        """eps, the skip ratio the constraint asks for."""
+        return self.lagrangian_callback.target_skip_ratio
+
+    @property
+    def num_decisions(self) -> int:
+        """Decisions (network inferences) made in training so far."""
+        return self._num_decisions
+
+    def decision_costs(self, infos: list[dict[str, Any]], primitive_steps: np.ndarray) -> np.ndarray:
+        """
+        Constraint cost of each decision.
+
+        :param infos: Infos of the VecEnv step (``info["lazyact"]["cost"]`` is the inference spent)
+        :param primitive_steps: n of each decision
+        :return: ``cost - (1 - eps) * n`` for ``cost_type="ratio"``, ``cost`` for ``"constant"``
+        """
+        costs = np.array([info[LAZYACT_INFO_KEY]["cost"] for info in infos], dtype=np.float32)
+        if self.cost_type == "ratio":
+            costs = costs - (1.0 - self.target_skip_ratio) * primitive_steps.astype(np.float32)
+        return costs
+
+    def collect_rollouts(  # type: ignore[override]
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        rollout_buffer: LazyRolloutBuffer,
+        n_rollout_steps: int,
+    ) -> bool:
+        """
+        Collect ``n_rollout_steps`` decisions per env into the rollout buffer.
+
+        :param env: The training environment
+        :param callback: Callback called at each decision
+        :param rollout_buffer: Buffer to fill
+        :param n_rollout_steps: Decisions to collect per env
+        :return: False if a callback stopped training
+        """
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        n_steps = 0
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+
+        while n_steps < n_rollout_steps:
+            with th.no_grad():
+                obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
+                actions, values, cost_values, log_probs = self.policy(obs_tensor)
+            actions = actions.cpu().numpy()
+            clipped_actions = actions
+            if isinstance(self.action_space, spaces.Box):
+                clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
+
+            new_obs, rewards, dones, infos = env.step(clipped_actions)
+            primitive_steps = np.array([info[LAZYACT_INFO_KEY]["steps"] for info in infos], dtype=np.int64)
+            self.num_timesteps += int(primitive_steps.sum())
+            self._num_decisions += env.num_envs
+            discounts = (self.gamma**primitive_steps).astype(np.float32)
+            costs = self.decision_costs(infos, primitive_steps)
+
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+
+            self._update_info_buffer(infos, dones)
+            n_steps += 1
+
+            # Bootstrap truncated episodes with the values of their last state, discounted by gamma^n
+            for idx, done in enumerate(dones):
+                if (
+                    done
+                    and infos[idx].get("terminal_observation") is not None
+                    and infos[idx].get("TimeLimit.truncated", False)
+                ):
+                    terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
+                    with th.no_grad():
+                        terminal_value, terminal_cost_value = self.policy.predict_values_and_costs(terminal_obs)  # type: ignore[arg-type]
+                    rewards[idx] += discounts[idx] * terminal_value[0].item()
+                    costs[idx] += discounts[idx] * terminal_cost_value[0].item()
+
+            rollout_buffer.add(
+                self._last_obs,  # type: ignore[arg-type]
+                actions,
+                rewards,
+                self._last_episode_starts,  # type: ignore[arg-type]
+                values,
+                log_probs,
+                cost=costs,
+                cost_value=cost_values,
+                discount=discounts,
+                primitive_steps=primitive_steps,
+            )
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+
+        with th.no_grad():
+            values, cost_values = self.policy.predict_values_and_costs(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+        rollout_buffer.compute_returns_and_advantage(
+            last_values=values, dones=dones, last_cost_values=cost_values, myopic_cost=self.cost_horizon == "myopic"
+        )
+
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    def train(self) -> None:
+        """Update the policy and both critics on the current rollout buffer."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
+        if self.clip_range_vf is not None:
+            clip_range_vf = self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
+        alpha = self.alpha
+
+        entropy_losses, skip_entropy_losses = [], []
+        pg_losses, value_losses, cost_value_losses = [], [], []
+        clip_fractions = []
+        approx_kl_divs: list[float] = []
+        continue_training = True
+        for epoch in range(self.n_epochs):
+            approx_kl_divs = []
+            for rollout_data in self.rollout_buffer.get(self.batch_size):
+                values, cost_values, log_prob, skip_entropy, action_entropy = self.policy.evaluate_actions(
+                    rollout_data.observations, rollout_data.actions
+                )
+                values = values.flatten()
+                cost_values = cost_values.flatten()
+                # Lagrangian advantage, scaled by 1 / (1 + alpha) to keep its scale while alpha moves
+                advantages = (rollout_data.advantages - alpha * rollout_data.cost_advantages) / (1.0 + alpha)
+                if self.normalize_advantage and len(advantages) > 1:
+                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+
+                ratio = th.exp(log_prob - rollout_data.old_log_prob)
+                policy_loss_1 = advantages * ratio
+                policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
+                policy_loss = -th.min(policy_loss_1, policy_loss_2).mean()
+                pg_losses.append(policy_loss.item())
+                clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
+
+                if self.clip_range_vf is None:
+                    values_pred, cost_values_pred = values, cost_values
+                else:
+                    values_pred = rollout_data.old_values + th.clamp(
+                        values - rollout_data.old_values, -clip_range_vf, clip_range_vf
+                    )
+                    cost_values_pred = rollout_data.old_cost_values + th.clamp(
+                        cost_values - rollout_data.old_cost_values, -clip_range_vf, clip_range_vf
+                    )
+                value_loss = F.mse_loss(rollout_data.returns, values_pred)
+                cost_value_loss = F.mse_loss(rollout_data.cost_returns, cost_values_pred)
+                value_losses.append(value_loss.item())
+                cost_value_losses.append(cost_value_loss.item())
+
+                entropy_loss = -th.mean(action_entropy)
+                skip_entropy_loss = -th.mean(skip_entropy)
+                entropy_losses.append(entropy_loss.item())
+                skip_entropy_losses.append(skip_entropy_loss.item())
+
+                loss = (
+                    policy_loss
+                    + self.ent_coef * entropy_loss
+                    + self.skip_ent_coef * skip_entropy_loss
+                    + self.vf_coef * value_loss
+                    + self.cost_vf_coef * cost_value_loss
+                )
+
+                with th.no_grad():
+                    log_ratio = log_prob - rollout_data.old_log_prob
+                    approx_kl_div = th.mean((th.exp(log_ratio) - 1) - log_ratio).cpu().numpy()
+                    approx_kl_divs.append(float(approx_kl_div))
+                if self.target_kl is not None and approx_kl_div > 1.5 * self.target_kl:
+                    continue_training = False
+                    if self.verbose >= 1:
+                        print(f"Early stopping at step {epoch} due to reaching max kl: {approx_kl_div:.2f}")
+                    break
+
+                self.policy.optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(self.trainable_parameters(), self.max_grad_norm)
+                self.policy.optimizer.step()
+                self._n_gradient_steps += 1
+
+            self._n_updates += 1
+            if not continue_training:
+                break
+
+        explained_var = explained_variance(self.rollout_buffer.values.flatten(), self.rollout_buffer.returns.flatten())
+        steps = self.rollout_buffer.primitive_steps
+        self.logger.record("train/entropy_loss", np.mean(entropy_losses))
+        self.logger.record("train/skip_entropy_loss", np.mean(skip_entropy_losses))
+        self.logger.record("train/policy_gradient_loss", np.mean(pg_losses))
+        self.logger.record("train/value_loss", np.mean(value_losses))
+        self.logger.record("train/approx_kl", np.mean(approx_kl_divs))
+        self.logger.record("train/clip_fraction", np.mean(clip_fractions))
+        self.logger.record("train/loss", loss.item())
+        self.logger.record("train/explained_variance", explained_var)
+        if self.policy.log_std is not None:
+            self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/clip_range", clip_range)
+        if self.clip_range_vf is not None:
+            self.logger.record("train/clip_range_vf", clip_range_vf)
+        self.logger.record("lazyact/skip_ratio", skip_ratio(steps.flatten()))
+        self.logger.record("lazyact/mean_skip", float(np.mean(steps) - 1.0))
+        self.logger.record("lazyact/alpha", alpha)
+        self.logger.record("lazyact/decisions", self._num_decisions)
+        self.logger.record("lazyact/gradient_steps", self._n_gradient_steps)
+        self.logger.record("lazyact/cost_value_loss", np.mean(cost_value_losses))
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        callbacks: list[BaseCallback] = [self.lagrangian_callback]
+        if isinstance(callback, list):
+            callbacks.extend(callback)
+        elif isinstance(callback, BaseCallback):
+            callbacks.append(callback)
+        elif callback is not None:
+            callbacks.append(ConvertCallback(callback))
+        if progress_bar:
+            callbacks.append(PrimitiveStepProgressBar())
+        combined = CallbackList(callbacks)
+        combined.init_callback(self)
+        return combined
+
+    def learn(
+        self: SelfLazyPPO,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "LazyPPO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfLazyPPO:
+        """
+        Train for ``total_timesteps`` primitive environment steps (see SB3's ``learn``).
+
+        With ``reset_num_timesteps=False`` training resumes: timesteps, decisions, gradient steps, alpha and
+        the multiplier's measurement window carry on.
+        """
+        if reset_num_timesteps:
+            self._num_decisions = 0
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    # ------------------------------------------------------------------ loading and conversion
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfLazyPPO],
+        path: str,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfLazyPPO:
+        """
+        Load a LazyPPO model (see SB3's ``load``). A plain env (or id) is wrapped with the saved
+        ``max_skip`` and ``gamma``; a VecEnv must match them.
+
+        :raises ValueError: for a file that is not a LazyPPO model (a plain PPO: use :meth:`from_ppo`), or an
+            env whose ``max_skip``, ``gamma`` or spaces differ from the saved model's
+        """
+        data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects, load_data=True)
+        if data is None or "max_skip" not in data or "lagrangian_callback" not in data:
+            policy_class = data.get("policy_class") if data else None
+            name = getattr(policy_class, "__name__", str(policy_class))
+            raise ValueError(
+                f"{path} is not a LazyPPO model (it has no max_skip; its policy is {name}). To start from a plain "
+                "PPO model, convert it with LazyPPO.from_ppo(path, env=..., max_skip=..., target_skip_ratio=...)"
+            )
+        if env is not None:
+            env = cls.make_lazy_env(env, data["max_skip"], data["gamma"])
+            for name in ("observation_space", "action_space"):
+                if getattr(env, name) != data[name]:
+                    raise ValueError(
+                        f"{name} mismatch: the saved model has {data[name]} but the env has {getattr(env, name)}"
+                    )
+        return super().load(  # type: ignore[return-value]
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+
+    @classmethod
+    def from_ppo(
+        cls: type[SelfLazyPPO],
+        ppo_model: "PPO | str",
+        env: GymEnv | str | None = None,
+        max_skip: int = 9,
+        target_skip_ratio: float = 0.0,
+        trainable: str = "heads",
+        initial_no_skip_prob: float = 0.99,
+        device: th.device | str = "auto",
+        **kwargs: Any,
+    ) -> SelfLazyPPO:
+        """
+        Build a LazyPPO from a pre-trained PPO (unconstrained pre-training), ready for constrained fine-tuning.
+
+        The features extractor(s), the MLP extractor, the reward value head and the action head are copied
+        (the action head gets zero weights on the ``onehot(k)`` inputs), so the lazy policy starts acting as
+        the PPO did. The skip head starts with zero weights and a bias that picks ``k = 0`` with probability
+        ``initial_no_skip_prob``, so it skips almost nothing at first; the cost head starts at zero.
+
+        ``trainable="heads"`` then trains only ``skip_net``, ``action_net`` (and ``log_std``), ``value_net``
+        and ``cost_value_net``; ``"all"`` trains everything.
+
+        PPO hyperparameters (gamma, gae_lambda, n_steps, batch_size, n_epochs, learning_rate, clip_range,
+        ent_coef, vf_coef, max_grad_norm) default to the PPO's; ``kwargs`` override them and pass any other
+        LazyPPO argument.
+
+        :param ppo_model: A PPO model or the path of its zip
+        :param env: Env id, gymnasium env or LazyAct VecEnv (required when the PPO has no env)
+        :param max_skip: K
+        :param target_skip_ratio: eps
+        :param trainable: ``"heads"`` or ``"all"``
+        :param initial_no_skip_prob: Initial ``P(k = 0)`` of the skip head
+        :param device: Device
+        :return: The LazyPPO model
+        """
+        if isinstance(ppo_model, str) or hasattr(ppo_model, "__fspath__"):
+            ppo_model = PPO.load(ppo_model, device=device)
+        if not isinstance(ppo_model, PPO):
+            raise TypeError(f"ppo_model must be a stable_baselines3 PPO (or the path of one), got {type(ppo_model).__name__}")
+        ppo_policy = ppo_model.policy
+        policy_name = _PPO_TO_LAZY_POLICY.get(type(ppo_policy))
+        if policy_name is None:
+            raise TypeError(f"unsupported PPO policy class {type(ppo_policy).__name__}: expected one of Mlp/Cnn/MultiInput")
+        if ppo_policy.use_sde:
+            raise ValueError("the PPO uses gSDE (use_sde=True), which LazyPPO does not support")
+        if env is None:
+            env = ppo_model.get_env()
+            if env is None:
+                raise ValueError("the PPO model has no env: pass env= (an env id, a gymnasium env or a LazyAct VecEnv)")
+            if not all(env.env_is_wrapped(LazyActWrapper)):
+                raise ValueError(
+                    "the PPO model's env is a VecEnv of plain envs, which cannot be re-wrapped: pass env= "
+                    "(an env id, a gymnasium env or sb3_lazyact.make_lazy_vec_env(...))"
+                )
+        inherited = dict(
+            gamma=ppo_model.gamma,
+            gae_lambda=ppo_model.gae_lambda,
+            n_steps=ppo_model.n_steps,
+            batch_size=ppo_model.batch_size,
+            n_epochs=ppo_model.n_epochs,
+            learning_rate=ppo_model.learning_rate,
+            clip_range=ppo_model.clip_range,
+            ent_coef=ppo_model.ent_coef,
+            vf_coef=ppo_model.vf_coef,
+            max_grad_norm=ppo_model.max_grad_norm,
+        )
+        inherited.update(kwargs)
+        policy_kwargs = dict(ppo_model.policy_kwargs)
+        policy_kwargs.update(inherited.pop("policy_kwargs", None) or {})
+        policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
+        policy_kwargs.setdefault("ortho_init", ppo_policy.ortho_init)
+        model = cls(
+            policy_name,
+            env,  # type: ignore[arg-type]
+            max_skip=max_skip,
+            target_skip_ratio=target_skip_ratio,
+            trainable=trainable,
+            policy_kwargs=policy_kwargs,
+            device=device,
+            **inherited,
+        )
+        if model.observation_space != ppo_model.observation_space:
+            raise ValueError(
+                f"observation_space mismatch: the PPO has {ppo_model.observation_space}, the env has {model.observation_space}"
+            )
+        ppo_inner = ppo_model.action_space
+        if composite_action_space(ppo_inner, max_skip) != model.action_space:
+            raise ValueError(f"action_space mismatch: the PPO acts in {ppo_inner}, the env's LazyAct space is {model.action_space}")
+        copy_ppo_weights(ppo_policy, model.policy)
+        model._apply_trainable()
+        return model
+
+
+def copy_ppo_weights(ppo_policy: ActorCriticPolicy, lazy_policy: LazyActorCriticPolicy) -> None:
+    """
+    Copy a PPO policy's weights into a LazyAct policy so that both act alike (see ``LazyPPO.from_ppo``).
+
+    :param ppo_policy: Source policy
+    :param lazy_policy: Destination policy (same architecture apart from the LazyAct heads)
+    """
+    source = ppo_policy.state_dict()
+    shared = {
+        name: tensor
+        for name, tensor in source.items()
+        if name.split(".")[0] in ("features_extractor", "pi_features_extractor", "vf_features_extractor", "mlp_extractor", "value_net")
+    }
+    missing, unexpected = lazy_policy.load_state_dict(shared, strict=False)
+    expected_missing = ("skip_net", "action_net", "cost_value_net", "log_std")
+    if unexpected or any(not name.startswith(expected_missing) for name in missing):
+        raise ValueError(f"PPO and LazyAct policy architectures differ: missing {missing}, unexpected {unexpected}")
+    latent_dim = ppo_policy.action_net.weight.shape[1]
+    with th.no_grad():
+        lazy_policy.action_net.weight.zero_()
+        lazy_policy.action_net.weight[:, :latent_dim].copy_(ppo_policy.action_net.weight)
+        lazy_policy.action_net.bias.copy_(ppo_policy.action_net.bias)
+        if lazy_policy.log_std is not None:
+            lazy_policy.log_std.copy_(ppo_policy.log_std)  # type: ignore[arg-type]
+        lazy_policy.cost_value_net.weight.zero_()
+        lazy_policy.cost_value_net.bias.zero_()
+
+
+__all__ = ["LazyPPO", "PrimitiveStepProgressBar", "copy_ppo_weights"]
