@@ -116,7 +116,7 @@ def test_bad_gamma():
 
 def test_unsupported_inner_action_space():
     inner = spaces.Tuple((spaces.Discrete(2), spaces.Discrete(3)))
-    with pytest.raises(TypeError, match="Unsupported inner action space.*Discrete, MultiDiscrete, MultiBinary, Box"):
+    with pytest.raises(TypeError, match=r"Unsupported inner action space.*Discrete, MultiDiscrete, MultiBinary, Box"):
         LazyActWrapper(CountingEnv(action_space=inner))
 
 

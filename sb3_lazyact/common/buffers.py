@@ -20,6 +20,7 @@ class LazyRolloutBufferSamples(NamedTuple):
     old_cost_values: th.Tensor
     cost_advantages: th.Tensor
     cost_returns: th.Tensor
+    old_skip_log_prob: th.Tensor
 
 
 class LazyDictRolloutBufferSamples(NamedTuple):
@@ -32,6 +33,7 @@ class LazyDictRolloutBufferSamples(NamedTuple):
     old_cost_values: th.Tensor
     cost_advantages: th.Tensor
     cost_returns: th.Tensor
+    old_skip_log_prob: th.Tensor
 
 
 def semi_mdp_gae(
@@ -77,7 +79,7 @@ def semi_mdp_gae(
 class _LazyBufferMixin:
     """The fields and computations the two LazyAct rollout buffers add to SB3's."""
 
-    _extra_names = ("cost_values", "cost_advantages", "cost_returns")
+    _extra_names = ("cost_values", "cost_advantages", "cost_returns", "skip_log_probs")
     buffer_size: int
     n_envs: int
     pos: int
@@ -91,10 +93,20 @@ class _LazyBufferMixin:
         self.cost_returns = np.zeros(shape, dtype=np.float32)
         self.discounts = np.zeros(shape, dtype=np.float32)
         self.primitive_steps = np.zeros(shape, dtype=np.int64)
+        self.skip_log_probs = np.zeros(shape, dtype=np.float32)
 
-    def _add_lazy(self, cost: np.ndarray, cost_value: th.Tensor, discount: np.ndarray, primitive_steps: np.ndarray) -> None:
+    def _add_lazy(
+        self,
+        cost: np.ndarray,
+        cost_value: th.Tensor,
+        discount: np.ndarray,
+        primitive_steps: np.ndarray,
+        skip_log_prob: th.Tensor | None,
+    ) -> None:
         # Called after the parent's add(), which advanced self.pos
         index = self.pos - 1
+        if skip_log_prob is not None:
+            self.skip_log_probs[index] = skip_log_prob.clone().cpu().numpy().flatten()
         self.costs[index] = np.asarray(cost)
         self.cost_values[index] = cost_value.clone().cpu().numpy().flatten()
         self.discounts[index] = np.asarray(discount)
@@ -120,11 +132,23 @@ class _LazyBufferMixin:
         last_v = last_values.clone().cpu().numpy().flatten()
         last_c = last_cost_values.clone().cpu().numpy().flatten()
         self.advantages, self.returns = semi_mdp_gae(
-            self.rewards, self.values, self.episode_starts, self.discounts, last_v, dones, self.gae_lambda  # type: ignore[attr-defined]
+            self.rewards,
+            self.values,
+            self.episode_starts,
+            self.discounts,
+            last_v,
+            dones,
+            self.gae_lambda,  # type: ignore[attr-defined]
         )
         cost_discounts = np.zeros_like(self.discounts) if myopic_cost else self.discounts
         self.cost_advantages, self.cost_returns = semi_mdp_gae(
-            self.costs, self.cost_values, self.episode_starts, cost_discounts, last_c, dones, self.gae_lambda  # type: ignore[attr-defined]
+            self.costs,
+            self.cost_values,
+            self.episode_starts,
+            cost_discounts,
+            last_c,
+            dones,
+            self.gae_lambda,  # type: ignore[attr-defined]
         )
 
     def _flatten_lazy(self) -> None:
@@ -159,16 +183,20 @@ class LazyRolloutBuffer(_LazyBufferMixin, RolloutBuffer):
         cost_value: th.Tensor,
         discount: np.ndarray,
         primitive_steps: np.ndarray,
+        skip_log_prob: th.Tensor | None = None,
     ) -> None:
         """
+        ``log_prob`` is the joint log-probability of ``(k, a)``; ``skip_log_prob`` its skip factor.
+
         :param cost: Constraint cost of each decision
         :param cost_value: Cost value of the decision state
         :param discount: ``gamma^n`` of each decision
         :param primitive_steps: n, the number of primitive steps each decision executed
+        :param skip_log_prob: ``log pi_k(k | s)`` of each decision
         (the other parameters are those of SB3's ``RolloutBuffer.add``)
         """
         super().add(obs, action, reward, episode_start, value, log_prob)
-        self._add_lazy(cost, cost_value, discount, primitive_steps)
+        self._add_lazy(cost, cost_value, discount, primitive_steps, skip_log_prob)
 
     def get(self, batch_size: int | None = None) -> Generator[LazyRolloutBufferSamples, None, None]:  # type: ignore[override]
         self._flatten_lazy()
@@ -198,10 +226,11 @@ class LazyDictRolloutBuffer(_LazyBufferMixin, DictRolloutBuffer):
         cost_value: th.Tensor,
         discount: np.ndarray,
         primitive_steps: np.ndarray,
+        skip_log_prob: th.Tensor | None = None,
     ) -> None:
         """See :meth:`LazyRolloutBuffer.add`."""
         super().add(obs, action, reward, episode_start, value, log_prob)
-        self._add_lazy(cost, cost_value, discount, primitive_steps)
+        self._add_lazy(cost, cost_value, discount, primitive_steps, skip_log_prob)
 
     def get(self, batch_size: int | None = None) -> Generator[LazyDictRolloutBufferSamples, None, None]:  # type: ignore[override]
         self._flatten_lazy()
@@ -209,5 +238,3 @@ class LazyDictRolloutBuffer(_LazyBufferMixin, DictRolloutBuffer):
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> LazyDictRolloutBufferSamples:  # type: ignore[override]
         return LazyDictRolloutBufferSamples(*super()._get_samples(batch_inds, env), *self._lazy_tensors(batch_inds))
-
-

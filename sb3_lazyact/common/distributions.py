@@ -146,24 +146,39 @@ class SkipActionDistribution:
         inner = self.action_distribution(skips).get_actions(deterministic=deterministic)
         return self.join(skips, inner)
 
-    def log_prob_and_entropy(self, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    def factored_log_prob(self, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
-        Joint log-probability and the two entropies, evaluated at the given skip lengths.
+        The two factors of the joint log-probability.
 
         :param actions: Flat actions
-        :return: ``log pi(k, a | s)``, ``H(pi_k(. | s))`` and ``H(pi_a(. | s, k))``
+        :return: ``log pi_k(k | s)`` and ``log pi_a(a | s, k)``
+        """
+        skips, inner = self.split(actions)
+        return self.skip_distribution.log_prob(skips), self.action_distribution(skips).log_prob(inner)
+
+    def log_prob_and_entropy(self, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """
+        Both log-probability factors and both entropies, evaluated at the given skip lengths.
+
+        :param actions: Flat actions
+        :return: ``log pi_k(k | s)``, ``log pi_a(a | s, k)``, ``H(pi_k(. | s))`` and ``H(pi_a(. | s, k))``
         """
         skips, inner = self.split(actions)
         action_distribution = self.action_distribution(skips)
-        log_prob = self.skip_distribution.log_prob(skips) + action_distribution.log_prob(inner)
-        return log_prob, self.skip_distribution.entropy(), action_distribution.entropy()
+        return (
+            self.skip_distribution.log_prob(skips),
+            action_distribution.log_prob(inner),
+            self.skip_distribution.entropy(),
+            action_distribution.entropy(),
+        )
 
     def log_prob(self, actions: th.Tensor) -> th.Tensor:
         """
         :param actions: Flat actions
         :return: Joint log-probability ``log pi_k(k | s) + log pi_a(a | s, k)``
         """
-        return self.log_prob_and_entropy(actions)[0]
+        skip_log_prob, action_log_prob = self.factored_log_prob(actions)
+        return skip_log_prob + action_log_prob
 
     def entropy(self) -> th.Tensor:
         """

@@ -32,9 +32,7 @@ def stack_frames_last_axis(env: gym.Env, n_stack: int) -> gym.Env:
     low = np.concatenate([inner_space.low] * n_stack, axis=-1)
     high = np.concatenate([inner_space.high] * n_stack, axis=-1)
     space = spaces.Box(low=low, high=high, dtype=inner_space.dtype)
-    return gym.wrappers.TransformObservation(
-        stacked, lambda obs: np.concatenate(list(obs), axis=-1), observation_space=space
-    )
+    return gym.wrappers.TransformObservation(stacked, lambda obs: np.concatenate(list(obs), axis=-1), observation_space=space)
 
 
 def make_lazy_wrapper(

@@ -21,9 +21,7 @@ from sb3_lazyact.common.wrappers import LazyActWrapper, composite_action_space, 
 def _policy_of(model: BaseAlgorithm | ActorCriticPolicy) -> ActorCriticPolicy:
     policy = model.policy if isinstance(model, BaseAlgorithm) else model
     if not isinstance(policy, ActorCriticPolicy):
-        raise TypeError(
-            f"model must be a LazyPPO or PPO model (or an actor-critic policy), got {type(model).__name__}"
-        )
+        raise TypeError(f"model must be a LazyPPO or PPO model (or an actor-critic policy), got {type(model).__name__}")
     return policy
 
 
@@ -131,7 +129,7 @@ class LazyRunner:
                 subset: Any = {key: np.asarray(value)[empty] for key, value in observations.items()}
             else:
                 subset = np.asarray(observations)[empty]
-            for index, (skip, inner) in zip(empty, self._decide(subset)):
+            for index, (skip, inner) in zip(empty, self._decide(subset), strict=False):
                 self._queues[index] = [inner] * (skip + 1)
         self.steps += self.n_envs
         chosen = [queue.pop(0) for queue in self._queues]
@@ -309,4 +307,3 @@ def evaluate_lazy_policy(
         result["episode_rewards"] = episode_rewards
         result["episode_lengths"] = episode_lengths
     return result
-

@@ -70,7 +70,11 @@ class LagrangianCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
-        if isinstance(target_skip_ratio, bool) or not isinstance(target_skip_ratio, (int, float)) or not 0.0 <= target_skip_ratio < 1.0:
+        if (
+            isinstance(target_skip_ratio, bool)
+            or not isinstance(target_skip_ratio, (int, float))
+            or not 0.0 <= target_skip_ratio < 1.0
+        ):
             raise ValueError(f"target_skip_ratio must be a float in [0, 1), got {target_skip_ratio!r}")
         if isinstance(alpha_lr, bool) or not isinstance(alpha_lr, (int, float)) or not alpha_lr >= 0:
             raise ValueError(f"alpha_lr must be a float >= 0, got {alpha_lr!r}")
@@ -135,7 +139,9 @@ class LagrangianCallback(BaseCallback):
         self.window_decisions = 0
         self.window_steps = 0
         if self.verbose >= 1:
-            print(f"LagrangianCallback: skip ratio {measured:.3f} (target {self.target_skip_ratio}), alpha -> {self.alpha:.4f}")
+            print(
+                f"LagrangianCallback: skip ratio {measured:.3f} (target {self.target_skip_ratio}), alpha -> {self.alpha:.4f}"
+            )
         return True
 
     def _on_step(self) -> bool:

@@ -190,34 +190,34 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
 
     def forward(  # type: ignore[override]
         self, obs: PyTorchObs, deterministic: bool = False
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """
         Forward pass in all the networks.
 
         :param obs: Observation
         :param deterministic: Whether to sample or use deterministic actions
-        :return: flat actions ``[k, *a]``, reward values, cost values, joint log-probability
+        :return: flat actions ``[k, *a]``, reward values, cost values, ``log pi_k(k | s)``, ``log pi_a(a | s, k)``
         """
         latent_pi, latent_vf = self._latents(obs)
         distribution = self._distribution_from_latent(latent_pi)
         actions = distribution.get_actions(deterministic=deterministic)
-        log_prob = distribution.log_prob(actions)
-        return actions, self.value_net(latent_vf), self.cost_value_net(latent_vf), log_prob
+        skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
+        return actions, self.value_net(latent_vf), self.cost_value_net(latent_vf), skip_log_prob, action_log_prob
 
     def evaluate_actions(  # type: ignore[override]
         self, obs: PyTorchObs, actions: th.Tensor
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """
         Evaluate flat actions under the current policy.
 
         :param obs: Observation
         :param actions: Flat actions ``[k, *a]``
-        :return: reward values, cost values, joint log-probability, skip entropy, action entropy (at k)
+        :return: reward values, cost values, ``log pi_k(k | s)``, ``log pi_a(a | s, k)``, skip entropy and
+            action entropy (at the given k)
         """
         latent_pi, latent_vf = self._latents(obs)
         distribution = self._distribution_from_latent(latent_pi)
-        log_prob, skip_entropy, action_entropy = distribution.log_prob_and_entropy(actions)
-        return self.value_net(latent_vf), self.cost_value_net(latent_vf), log_prob, skip_entropy, action_entropy
+        return (self.value_net(latent_vf), self.cost_value_net(latent_vf), *distribution.log_prob_and_entropy(actions))
 
     def get_distribution(self, obs: PyTorchObs) -> SkipActionDistribution:  # type: ignore[override]
         """

@@ -60,9 +60,7 @@ def composite_action_space(inner: spaces.Space, max_skip: int) -> spaces.Space:
         return spaces.MultiDiscrete(np.array([max_skip + 1, int(inner.n)], dtype=np.int64))
     if isinstance(inner, spaces.MultiDiscrete):
         if inner.nvec.ndim != 1:
-            raise ValueError(
-                f"inner action space MultiDiscrete must have a 1-d nvec, got nvec of shape {inner.nvec.shape}"
-            )
+            raise ValueError(f"inner action space MultiDiscrete must have a 1-d nvec, got nvec of shape {inner.nvec.shape}")
         return spaces.MultiDiscrete(np.concatenate([[max_skip + 1], inner.nvec]).astype(np.int64))
     if isinstance(inner, spaces.MultiBinary):
         n_bits = int(np.prod(inner.shape))

@@ -103,6 +103,11 @@ class LazyPPO(OnPolicyAlgorithm):
     :param trainable: ``"all"`` trains every parameter; ``"heads"`` only the skip head, the action head
         (and ``log_std``), the reward and the cost value heads, freezing the features extractor and the MLP
         extractor (used to fine-tune a pre-trained PPO, see :meth:`from_ppo`)
+    :param factored_policy_loss: Clip the two factors of ``pi(k, a | s) = pi_k(k | s) pi_a(a | s, k)`` separately,
+        the skip factor with the Lagrangian advantage ``(A_R - alpha A_C) / (1 + alpha)`` and the action factor
+        with the reward advantage ``A_R`` alone (the decision cost does not depend on a given k, so its
+        advantage only adds variance to the action's gradient). False: one clipped ratio of the joint
+        probability with the Lagrangian advantage (the LazyAct paper's form)
     (the other parameters are those of SB3's ``PPO``; ``n_steps`` counts decisions)
     """
 
@@ -142,6 +147,7 @@ class LazyPPO(OnPolicyAlgorithm):
         max_grad_norm: float = 0.5,
         target_kl: float | None = None,
         trainable: str = "all",
+        factored_policy_loss: bool = True,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -179,6 +185,7 @@ class LazyPPO(OnPolicyAlgorithm):
         self.cost_horizon = cost_horizon
         self.trainable = trainable
         self.skip_ent_coef = skip_ent_coef
+        self.factored_policy_loss = factored_policy_loss
         self.cost_vf_coef = cost_vf_coef
         self._n_gradient_steps = 0
         self._num_decisions = 0
@@ -261,7 +268,9 @@ class LazyPPO(OnPolicyAlgorithm):
         """
         wrapped = env.env_is_wrapped(LazyActWrapper)
         if not all(wrapped):
-            raise ValueError(f"env is a {type(env).__name__} whose envs are not all LazyAct-wrapped: " + _unwrapped_description(env))
+            raise ValueError(
+                f"env is a {type(env).__name__} whose envs are not all LazyAct-wrapped: " + _unwrapped_description(env)
+            )
         env_skips = env.get_attr("max_skip")
         if any(k != max_skip for k in env_skips):
             raise ValueError(
@@ -394,7 +403,8 @@ class LazyPPO(OnPolicyAlgorithm):
         while n_steps < n_rollout_steps:
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
-                actions, values, cost_values, log_probs = self.policy(obs_tensor)
+                actions, values, cost_values, skip_log_probs, action_log_probs = self.policy(obs_tensor)
+                log_probs = skip_log_probs + action_log_probs
             actions = actions.cpu().numpy()
             clipped_actions = actions
             if isinstance(self.action_space, spaces.Box):
@@ -438,6 +448,7 @@ class LazyPPO(OnPolicyAlgorithm):
                 cost_value=cost_values,
                 discount=discounts,
                 primitive_steps=primitive_steps,
+                skip_log_prob=skip_log_probs,
             )
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
@@ -469,22 +480,35 @@ class LazyPPO(OnPolicyAlgorithm):
         for epoch in range(self.n_epochs):
             approx_kl_divs = []
             for rollout_data in self.rollout_buffer.get(self.batch_size):
-                values, cost_values, log_prob, skip_entropy, action_entropy = self.policy.evaluate_actions(
-                    rollout_data.observations, rollout_data.actions
+                values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = (
+                    self.policy.evaluate_actions(rollout_data.observations, rollout_data.actions)
                 )
                 values = values.flatten()
                 cost_values = cost_values.flatten()
+                log_prob = skip_log_prob + action_log_prob
+                reward_advantages = rollout_data.advantages
                 # Lagrangian advantage, scaled by 1 / (1 + alpha) to keep its scale while alpha moves
-                advantages = (rollout_data.advantages - alpha * rollout_data.cost_advantages) / (1.0 + alpha)
-                if self.normalize_advantage and len(advantages) > 1:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-
-                ratio = th.exp(log_prob - rollout_data.old_log_prob)
-                policy_loss_1 = advantages * ratio
-                policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
-                policy_loss = -th.min(policy_loss_1, policy_loss_2).mean()
+                lagrangian_advantages = (reward_advantages - alpha * rollout_data.cost_advantages) / (1.0 + alpha)
+                if self.factored_policy_loss:
+                    # The decision cost depends on k only: the action factor learns from the reward advantage,
+                    # the skip factor from the Lagrangian one; each factor has its own clipped ratio
+                    old_action_log_prob = rollout_data.old_log_prob - rollout_data.old_skip_log_prob
+                    terms = [
+                        (skip_log_prob - rollout_data.old_skip_log_prob, lagrangian_advantages),
+                        (action_log_prob - old_action_log_prob, reward_advantages),
+                    ]
+                else:
+                    terms = [(log_prob - rollout_data.old_log_prob, lagrangian_advantages)]
+                policy_loss = th.zeros((), device=self.device)
+                for log_ratio_term, advantages in terms:
+                    if self.normalize_advantage and len(advantages) > 1:
+                        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                    ratio = th.exp(log_ratio_term)
+                    policy_loss_1 = advantages * ratio
+                    policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
+                    policy_loss = policy_loss - th.min(policy_loss_1, policy_loss_2).mean()
+                    clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
                 pg_losses.append(policy_loss.item())
-                clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
 
                 if self.clip_range_vf is None:
                     values_pred, cost_values_pred = values, cost_values
@@ -627,9 +651,7 @@ class LazyPPO(OnPolicyAlgorithm):
             env = cls.make_lazy_env(env, data["max_skip"], data["gamma"])
             for name in ("observation_space", "action_space"):
                 if getattr(env, name) != data[name]:
-                    raise ValueError(
-                        f"{name} mismatch: the saved model has {data[name]} but the env has {getattr(env, name)}"
-                    )
+                    raise ValueError(f"{name} mismatch: the saved model has {data[name]} but the env has {getattr(env, name)}")
         return super().load(  # type: ignore[return-value]
             path,
             env=env,
@@ -728,7 +750,9 @@ class LazyPPO(OnPolicyAlgorithm):
             )
         ppo_inner = ppo_model.action_space
         if composite_action_space(ppo_inner, max_skip) != model.action_space:
-            raise ValueError(f"action_space mismatch: the PPO acts in {ppo_inner}, the env's LazyAct space is {model.action_space}")
+            raise ValueError(
+                f"action_space mismatch: the PPO acts in {ppo_inner}, the env's LazyAct space is {model.action_space}"
+            )
         copy_ppo_weights(ppo_policy, model.policy)
         model._apply_trainable()
         return model
@@ -745,7 +769,8 @@ def copy_ppo_weights(ppo_policy: ActorCriticPolicy, lazy_policy: LazyActorCritic
     shared = {
         name: tensor
         for name, tensor in source.items()
-        if name.split(".")[0] in ("features_extractor", "pi_features_extractor", "vf_features_extractor", "mlp_extractor", "value_net")
+        if name.split(".")[0]
+        in ("features_extractor", "pi_features_extractor", "vf_features_extractor", "mlp_extractor", "value_net")
     }
     missing, unexpected = lazy_policy.load_state_dict(shared, strict=False)
     expected_missing = ("skip_net", "action_net", "cost_value_net", "log_std")

@@ -1,0 +1,97 @@
+"""
+CartPole-v1: pre-train PPO without skipping, convert with LazyPPO.from_ppo, fine-tune for 100k primitive
+steps under each skip target, evaluate deterministically (20 episodes) on the raw env with the action-queue
+runner. One pre-trained PPO per seed, shared by all targets of that seed.
+
+    python -m benchmarks.cartpole_finetune --seeds 0 1 2 --targets 0.5 0.8
+"""
+
+import argparse
+import time
+
+import numpy as np
+import torch as th
+
+from benchmarks.common import write_results
+from sb3_lazyact.common.evaluation import evaluate_lazy_policy
+from sb3_lazyact.quickstart import ENV_ID, FINETUNE_KWARGS, finetune_lazy, pretrain_ppo
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--targets", type=float, nargs="+", default=[0.5, 0.8])
+    parser.add_argument("--pretrain-timesteps", type=int, default=100_000)
+    parser.add_argument("--finetune-timesteps", type=int, default=100_000)
+    parser.add_argument("--episodes", type=int, default=20)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    import gymnasium as gym
+
+    runs = []
+    for seed in args.seeds:
+        ppo = pretrain_ppo(args.pretrain_timesteps, seed=seed)
+        ppo_eval = evaluate_lazy_policy(ppo, gym.make(ENV_ID), n_eval_episodes=args.episodes, count_flops=False)
+        for target in args.targets:
+            start = time.perf_counter()
+            lazy = finetune_lazy(ppo, target, args.finetune_timesteps, seed=seed)
+            seconds = time.perf_counter() - start
+            det = evaluate_lazy_policy(lazy, gym.make(ENV_ID), n_eval_episodes=args.episodes, count_flops=False)
+            sto = evaluate_lazy_policy(
+                lazy, gym.make(ENV_ID), n_eval_episodes=args.episodes, count_flops=False, deterministic=False
+            )
+            run = dict(
+                seed=seed,
+                target=target,
+                ppo_return=ppo_eval["mean_reward"],
+                det_return=det["mean_reward"],
+                det_return_std=det["std_reward"],
+                det_skip_ratio=det["skip_ratio"],
+                stoch_return=sto["mean_reward"],
+                stoch_skip_ratio=sto["skip_ratio"],
+                alpha=lazy.alpha,
+                decisions=lazy.num_decisions,
+                primitive_steps=lazy.num_timesteps,
+                gradient_steps=lazy._n_gradient_steps,
+                finetune_seconds=seconds,
+                meets_issue_criterion=bool(
+                    det["mean_reward"] >= 475 and det["skip_ratio"] >= {0.8: 0.75, 0.5: 0.45}.get(target, target - 0.05)
+                ),
+            )
+            runs.append(run)
+            print({k: round(v, 3) if isinstance(v, float) else v for k, v in run.items()}, flush=True)
+
+    lines = [
+        "# CartPole-v1: PPO pre-training, then LazyPPO fine-tuning under a skip target",
+        "",
+        f"Pre-training {args.pretrain_timesteps} primitive steps (rl-zoo PPO hyperparameters), fine-tuning "
+        f"{args.finetune_timesteps} primitive steps, max_skip 9, {args.episodes} evaluation episodes per cell, "
+        "torch 1 thread. Deterministic (deployed) and stochastic (trained) policies, both evaluated with the "
+        "action-queue runner on the raw env.",
+        "",
+        "| seed | target | PPO return | LazyPPO det. return | det. skip ratio | stoch. return | stoch. skip ratio "
+        "| alpha | decisions / primitive steps | meets issue criterion |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        lines.append(
+            f"| {r['seed']} | {r['target']} | {r['ppo_return']:.1f} | {r['det_return']:.1f} +- {r['det_return_std']:.1f} "
+            f"| {r['det_skip_ratio']:.3f} | {r['stoch_return']:.1f} | {r['stoch_skip_ratio']:.3f} | {r['alpha']:.2f} "
+            f"| {r['decisions']} / {r['primitive_steps']} | {'yes' if r['meets_issue_criterion'] else 'no'} |"
+        )
+    lines.append("")
+    for target in args.targets:
+        cell = [r for r in runs if r["target"] == target]
+        lines.append(
+            f"- target {target}: deterministic return {np.mean([r['det_return'] for r in cell]):.1f} "
+            f"(min {min(r['det_return'] for r in cell):.1f}), deterministic skip ratio "
+            f"{np.mean([r['det_skip_ratio'] for r in cell]):.3f} (min {min(r['det_skip_ratio'] for r in cell):.3f}); "
+            f"{sum(r['meets_issue_criterion'] for r in cell)}/{len(cell)} seeds meet the issue's criterion"
+        )
+    lines += ["", "Fine-tuning hyperparameters: `" + repr(dict(FINETUNE_KWARGS.items())) + "`"]
+    paths = write_results("cartpole_finetune", "\n".join(lines), dict(args=vars(args), runs=runs))
+    print("wrote", *paths)
+
+
+if __name__ == "__main__":
+    main()

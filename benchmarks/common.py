@@ -1,0 +1,46 @@
+"""Shared helpers of the benchmark scripts: versions, command line and result files."""
+
+import json
+import platform
+import sys
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+PACKAGES = ("sb3-lazyact", "stable-baselines3", "gymnasium", "torch", "numpy")
+
+
+def versions() -> dict[str, str]:
+    """:return: Python and package versions"""
+    found = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = "not installed"
+    return found
+
+
+def command_line() -> str:
+    """:return: The command that is running, as typed"""
+    return " ".join(["python", "-m", "benchmarks." + Path(sys.argv[0]).stem, *sys.argv[1:]])
+
+
+def write_results(name: str, markdown: str, raw: dict[str, Any]) -> tuple[Path, Path]:
+    """
+    Write ``results/<name>.md`` and ``results/<name>.json``.
+
+    :param name: Base name
+    :param markdown: Table and text
+    :param raw: Raw numbers (versions and the command are added)
+    :return: Both paths
+    """
+    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    raw = {"command": command_line(), "versions": versions(), **raw}
+    header = f"Command: `{raw['command']}`\n\nVersions: " + ", ".join(f"{k} {v}" for k, v in raw["versions"].items())
+    md_path = RESULTS_DIR / f"{name}.md"
+    json_path = RESULTS_DIR / f"{name}.json"
+    md_path.write_text(markdown.rstrip() + "\n\n" + header + "\n")
+    json_path.write_text(json.dumps(raw, indent=2, default=float) + "\n")
+    return md_path, json_path

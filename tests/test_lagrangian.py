@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+
+from sb3_lazyact import LagrangianCallback, skip_ratio
+from sb3_lazyact.common.lagrangian import check_target_skip_ratio
+
+
+def test_skip_ratio_accounting():
+    # decisions of 1, 4 and 5 primitive steps: 10 states, 3 inferences, 7 skipped
+    assert skip_ratio([1, 4, 5]) == pytest.approx(0.7)
+    assert skip_ratio([1, 1, 1]) == 0.0
+    assert skip_ratio([]) == 0.0
+
+
+def test_update_rule_and_clamp_at_zero():
+    callback = LagrangianCallback(target_skip_ratio=0.8, alpha_lr=0.5, update_interval=100)
+    assert callback.update_alpha(0.2) == pytest.approx(0.3)  # 0 + 0.5 * (0.8 - 0.2)
+    assert callback.update_alpha(0.6) == pytest.approx(0.4)
+    assert callback.update_alpha(1.0) == pytest.approx(0.3)
+    assert callback.update_alpha(2.0) == 0.0  # max(0, 0.3 - 0.6)
+
+
+def test_alpha_moves_once_per_interval_of_gradient_steps_with_the_window_skip_ratio():
+    callback = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=1.0, update_interval=100, initial_alpha=0.1)
+    callback.record([1, 1, 2])  # SR = 1/4
+    assert not callback.maybe_update(99)
+    assert callback.alpha == pytest.approx(0.1)
+    assert callback.maybe_update(100)
+    assert callback.alpha == pytest.approx(0.35)
+    assert callback.window_steps == 0 and callback.window_decisions == 0
+    # No new interval elapsed: nothing happens even with new data
+    callback.record([4])
+    assert not callback.maybe_update(150)
+    # Two intervals elapsed at once: the rule is applied twice with the same measurement (SR = 3/4)
+    assert callback.maybe_update(300)
+    assert callback.alpha == pytest.approx(0.35 - 0.25 - 0.25 if 0.35 - 0.5 > 0 else 0.0)
+    assert callback.n_adjustments == 3
+    assert callback.last_skip_ratio == pytest.approx(0.75)
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(target_skip_ratio=1.0), "target_skip_ratio"),
+        (dict(target_skip_ratio=-0.1), "target_skip_ratio"),
+        (dict(target_skip_ratio=0.5, alpha_lr=-1.0), "alpha_lr"),
+        (dict(target_skip_ratio=0.5, update_interval=0), "alpha_update_interval"),
+        (dict(target_skip_ratio=0.5, update_interval=2.5), "alpha_update_interval"),
+        (dict(target_skip_ratio=0.5, initial_alpha=-1.0), "initial_alpha"),
+    ],
+)
+def test_bad_arguments(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        LagrangianCallback(**kwargs)
+
+
+def test_target_ceiling_depends_on_max_skip():
+    assert check_target_skip_ratio(0.85, 9) == 0.85
+    with pytest.raises(ValueError, match=r"target_skip_ratio.*\[0, 0.9\).*max_skip=9.*got 0.9"):
+        check_target_skip_ratio(0.9, 9)
+    with pytest.raises(ValueError, match="max_skip=0"):
+        check_target_skip_ratio(0.1, 0)
+    assert check_target_skip_ratio(0.0, 0) == 0.0
+    assert np.isnan(LagrangianCallback(0.5).last_skip_ratio)

@@ -1,0 +1,41 @@
+"""
+Learning on CartPole-v1: a PPO pre-trained without skipping is converted with ``LazyPPO.from_ppo`` and
+fine-tuned under a skip target. The fast test runs in CI; the full criterion of the LazyPPO issue is behind
+the ``slow`` marker (``pytest -m slow``) and its numbers across seeds are in
+benchmarks/results/cartpole_finetune.md.
+"""
+
+import gymnasium as gym
+import pytest
+
+from sb3_lazyact import evaluate_lazy_policy, skip_ratio
+from sb3_lazyact.quickstart import ENV_ID, finetune_lazy, pretrain_ppo
+
+
+@pytest.fixture(scope="module")
+def pretrained():
+    ppo = pretrain_ppo(100_000, seed=0)
+    result = evaluate_lazy_policy(ppo, gym.make(ENV_ID), n_eval_episodes=10, count_flops=False)
+    assert result["mean_reward"] >= 475, "pre-training must solve CartPole first"
+    return ppo
+
+
+def test_constraint_moves_the_skip_ratio_from_zero_to_the_target(pretrained):
+    model = finetune_lazy(pretrained, target_skip_ratio=0.5, total_timesteps=0, seed=0)
+    start = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=3, count_flops=False, deterministic=False)
+    assert start["skip_ratio"] < 0.1, "the converted policy starts by skipping almost nothing"
+    model.learn(60_000, reset_num_timesteps=False)
+    result = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=10, count_flops=False)
+    assert model.alpha > 0, "the multiplier had to rise to push the skip ratio up"
+    assert result["skip_ratio"] >= 0.45
+    assert result["mean_reward"] >= 200
+    assert skip_ratio(model.rollout_buffer.primitive_steps.flatten()) >= 0.4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("target, min_skip_ratio", [(0.8, 0.75), (0.5, 0.45)])
+def test_issue_criterion(pretrained, target, min_skip_ratio):
+    model = finetune_lazy(pretrained, target_skip_ratio=target, total_timesteps=100_000, seed=0)
+    result = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=20, count_flops=False)
+    assert result["skip_ratio"] >= min_skip_ratio
+    assert result["mean_reward"] >= 475
