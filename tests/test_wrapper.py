@@ -157,3 +157,23 @@ def test_frame_stack_inside_the_wrapper():
     obs, *_ = env.step((2, 0))  # three primitive steps: the stack holds the three newest frames
     assert obs.shape == (12,)
     assert not np.allclose(obs[:4], obs[8:])
+
+
+def test_atari_preprocessing_and_frame_stack_run_per_primitive_step():
+    ale_py = pytest.importorskip("ale_py")
+    gym.register_envs(ale_py)
+    from sb3_lazyact import make_lazy_atari_env
+
+    env = make_lazy_atari_env("PongNoFrameskip-v4", n_envs=1, max_skip=3, seed=0)
+    assert env.observation_space.shape == (84, 84, 4)
+    assert env.action_space == spaces.MultiDiscrete([4, 6])
+    env.reset()
+    total_steps = 0
+    for _ in range(15):
+        obs, _, _, infos = env.step(np.array([[3, 2]]))
+        total_steps += infos[0]["lazyact"]["steps"]
+    assert total_steps == 60  # every decision ran 4 primitive (frame-skipped) steps
+    # The 4 stacked frames are the 4 newest primitive observations, not 4 decisions apart: consecutive
+    # frames of a moving paddle differ, and so do the first and last
+    frames = obs[0].transpose(2, 0, 1).astype(int)
+    assert all(np.abs(frames[i + 1] - frames[i]).sum() > 0 for i in range(3))

@@ -108,6 +108,8 @@ class LazyPPO(OnPolicyAlgorithm):
         with the reward advantage ``A_R`` alone (the decision cost does not depend on a given k, so its
         advantage only adds variance to the action's gradient). False: one clipped ratio of the joint
         probability with the Lagrangian advantage (the LazyAct paper's form)
+    :param normalize_advantage_per_critic: Standardise the reward and the cost advantages separately (per
+        mini-batch) before combining them, so that alpha trades them in comparable units
     (the other parameters are those of SB3's ``PPO``; ``n_steps`` counts decisions)
     """
 
@@ -148,6 +150,7 @@ class LazyPPO(OnPolicyAlgorithm):
         target_kl: float | None = None,
         trainable: str = "all",
         factored_policy_loss: bool = True,
+        normalize_advantage_per_critic: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -186,6 +189,7 @@ class LazyPPO(OnPolicyAlgorithm):
         self.trainable = trainable
         self.skip_ent_coef = skip_ent_coef
         self.factored_policy_loss = factored_policy_loss
+        self.normalize_advantage_per_critic = normalize_advantage_per_critic
         self.cost_vf_coef = cost_vf_coef
         self._n_gradient_steps = 0
         self._num_decisions = 0
@@ -487,8 +491,12 @@ class LazyPPO(OnPolicyAlgorithm):
                 cost_values = cost_values.flatten()
                 log_prob = skip_log_prob + action_log_prob
                 reward_advantages = rollout_data.advantages
+                cost_advantages = rollout_data.cost_advantages
+                if self.normalize_advantage_per_critic and len(reward_advantages) > 1:
+                    reward_advantages = (reward_advantages - reward_advantages.mean()) / (reward_advantages.std() + 1e-8)
+                    cost_advantages = (cost_advantages - cost_advantages.mean()) / (cost_advantages.std() + 1e-8)
                 # Lagrangian advantage, scaled by 1 / (1 + alpha) to keep its scale while alpha moves
-                lagrangian_advantages = (reward_advantages - alpha * rollout_data.cost_advantages) / (1.0 + alpha)
+                lagrangian_advantages = (reward_advantages - alpha * cost_advantages) / (1.0 + alpha)
                 if self.factored_policy_loss:
                     # The decision cost depends on k only: the action factor learns from the reward advantage,
                     # the skip factor from the Lagrangian one; each factor has its own clipped ratio
