@@ -7,6 +7,7 @@ runner. One pre-trained PPO per seed, shared by all targets of that seed.
 """
 
 import argparse
+import ast
 import time
 
 import numpy as np
@@ -24,7 +25,12 @@ def main() -> None:
     parser.add_argument("--pretrain-timesteps", type=int, default=100_000)
     parser.add_argument("--finetune-timesteps", type=int, default=100_000)
     parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="override fine-tuning hyperparameters (Python literals)"
+    )
+    parser.add_argument("--name", default="cartpole_finetune", help="base name of the result files")
     args = parser.parse_args()
+    overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
     th.set_num_threads(1)
     import gymnasium as gym
 
@@ -34,7 +40,7 @@ def main() -> None:
         ppo_eval = evaluate_lazy_policy(ppo, gym.make(ENV_ID), n_eval_episodes=args.episodes, count_flops=False)
         for target in args.targets:
             start = time.perf_counter()
-            lazy = finetune_lazy(ppo, target, args.finetune_timesteps, seed=seed)
+            lazy = finetune_lazy(ppo, target, args.finetune_timesteps, seed=seed, **overrides)
             seconds = time.perf_counter() - start
             det = evaluate_lazy_policy(lazy, gym.make(ENV_ID), n_eval_episodes=args.episodes, count_flops=False)
             sto = evaluate_lazy_policy(
@@ -88,8 +94,8 @@ def main() -> None:
             f"{np.mean([r['det_skip_ratio'] for r in cell]):.3f} (min {min(r['det_skip_ratio'] for r in cell):.3f}); "
             f"{sum(r['meets_issue_criterion'] for r in cell)}/{len(cell)} seeds meet the issue's criterion"
         )
-    lines += ["", "Fine-tuning hyperparameters: `" + repr(dict(FINETUNE_KWARGS.items())) + "`"]
-    paths = write_results("cartpole_finetune", "\n".join(lines), dict(args=vars(args), runs=runs))
+    lines += ["", "Fine-tuning hyperparameters: `" + repr({**FINETUNE_KWARGS, **overrides}) + "`"]
+    paths = write_results(args.name, "\n".join(lines), dict(args=vars(args), runs=runs))
     print("wrote", *paths)
 
 

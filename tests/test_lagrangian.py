@@ -62,3 +62,24 @@ def test_target_ceiling_depends_on_max_skip():
         check_target_skip_ratio(0.1, 0)
     assert check_target_skip_ratio(0.0, 0) == 0.0
     assert np.isnan(LagrangianCallback(0.5).last_skip_ratio)
+
+
+def test_pid_lagrangian():
+    from sb3_lazyact.common.lagrangian import PIDLagrangianCallback
+
+    pid = PIDLagrangianCallback(target_skip_ratio=0.5, kp=2.0, ki=0.5, kd=1.0)
+    # e = 0.5: I = 0.25, P = 1.0, no derivative yet
+    assert pid.update_alpha(0.0) == pytest.approx(1.25)
+    # e = 0.3: I = 0.4, P = 0.6, derivative max(0, -0.2) = 0
+    assert pid.update_alpha(0.2) == pytest.approx(1.0)
+    # e = 0.4: I = 0.6, P = 0.8, D = 0.1
+    assert pid.update_alpha(0.1) == pytest.approx(1.5)
+    # over the target: e = -0.5, I = 0.35, P = -1.0 -> clamped at 0
+    assert pid.update_alpha(1.0) == 0.0
+    assert pid.integral == pytest.approx(0.35)
+    plain = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=0.5)
+    integral_only = PIDLagrangianCallback(target_skip_ratio=0.5, kp=0.0, ki=0.5, kd=0.0)
+    for measured in (0.1, 0.3, 0.9, 0.2):
+        assert integral_only.update_alpha(measured) == pytest.approx(plain.update_alpha(measured))
+    with pytest.raises(ValueError, match="kp must be a float >= 0"):
+        PIDLagrangianCallback(0.5, kp=-1.0)

@@ -166,3 +166,58 @@ class LagrangianCallback(BaseCallback):
         self.locals = {}
         self.globals = {}
         self.parent = None
+
+
+class PIDLagrangianCallback(LagrangianCallback):
+    """
+    PID Lagrangian (Stooke, Achiam, Abbeel, ICML 2020), on the error ``e = target_skip_ratio - SR``:
+
+    ``I <- max(0, I + ki * e)``, ``alpha = max(0, kp * e + I + kd * max(0, e - e_prev))``
+
+    With ``kp = kd = 0`` it is the plain rule of :class:`LagrangianCallback` with ``alpha_lr = ki``. The
+    proportional term reacts to the current violation without the integrator's wind-up, which damps the
+    overshoot of the skip ratio past the target.
+
+    :param target_skip_ratio: eps
+    :param kp: Proportional gain
+    :param ki: Integral gain (the plain rule's ``alpha_lr``)
+    :param kd: Derivative gain (on increases of the violation only)
+    :param update_interval: Gradient steps between two adjustments
+    :param initial_alpha: Starting value of the integral term (and so of alpha)
+    :param verbose: Verbosity level
+    """
+
+    def __init__(
+        self,
+        target_skip_ratio: float,
+        kp: float = 1.0,
+        ki: float = 0.05,
+        kd: float = 0.0,
+        update_interval: int = 100,
+        initial_alpha: float = 0.0,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(
+            target_skip_ratio, alpha_lr=ki, update_interval=update_interval, initial_alpha=initial_alpha, verbose=verbose
+        )
+        for name, value in (("kp", kp), ("kd", kd)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+                raise ValueError(f"{name} must be a float >= 0, got {value!r}")
+        self.kp = float(kp)
+        self.kd = float(kd)
+        self.integral = float(initial_alpha)
+        self.previous_error: float | None = None
+
+    def update_alpha(self, measured_skip_ratio: float) -> float:
+        """
+        One PID step.
+
+        :param measured_skip_ratio: SR
+        :return: The new alpha
+        """
+        error = self.target_skip_ratio - measured_skip_ratio
+        self.integral = max(0.0, self.integral + self.alpha_lr * error)
+        derivative = 0.0 if self.previous_error is None else max(0.0, error - self.previous_error)
+        self.previous_error = error
+        self.alpha = max(0.0, self.kp * error + self.integral + self.kd * derivative)
+        return self.alpha

@@ -1,0 +1,224 @@
+"""
+rl-zoo integration: ``python -m sb3_lazyact.zoo train|enjoy --algo lazy_ppo --env ENV [rl-zoo flags]``.
+
+rl-zoo has no plug-in entry point for algorithms; the documented route is a small launcher that adds the
+algorithm to rl-zoo's tables before calling its own ``train()`` / ``enjoy()``. This module registers
+``lazy_ppo`` in ``rl_zoo3.utils.ALGOS`` and in rl-zoo's Optuna sampler tables, points ``--conf-file`` at
+``zoo_configs/lazy_ppo.yml`` by default, and makes rl-zoo build LazyAct environments correctly:
+``frame_stack`` and every ``env_wrapper`` act per primitive step *inside* :class:`LazyActWrapper`
+(a ``VecFrameStack`` outside would stack decisions, not frames).
+
+Extra YAML keys for ``lazy_ppo``: LazyPPO's own arguments (``max_skip``, ``target_skip_ratio``,
+``alpha_lr``, ...) and ``pretrained_ppo``: the path of a PPO zip (such as one rl-zoo trained) to start from
+with :meth:`LazyPPO.from_ppo` (also the ``--pretrained-ppo PATH`` flag).
+"""
+
+import inspect
+import sys
+from copy import deepcopy
+from pathlib import Path
+from typing import Any
+
+from sb3_lazyact.ppo import LazyPPO
+
+LAZY_ALGOS = ("lazy_ppo",)
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
+# rl-zoo's own keys (consumed by its ExperimentManager, not passed to the model)
+ZOO_KEYS = {
+    "n_envs",
+    "n_timesteps",
+    "policy",
+    "normalize",
+    "normalize_kwargs",
+    "env_wrapper",
+    "vec_env_wrapper",
+    "frame_stack",
+    "callback",
+    "env_kwargs",
+    "monitor_kwargs",
+    "pretrained_ppo",
+}
+
+
+class ZooLazyPPO(LazyPPO):
+    """
+    LazyPPO as rl-zoo builds it: with ``pretrained_ppo`` (a PPO zip path) the model is made by
+    :meth:`LazyPPO.from_ppo` on the env rl-zoo created, otherwise as usual. Saved models are plain LazyPPO.
+    """
+
+    def __new__(cls, *args: Any, pretrained_ppo: str | None = None, **kwargs: Any) -> LazyPPO:  # type: ignore[misc]
+        if pretrained_ppo is None:
+            return super().__new__(cls)
+        kwargs.pop("policy", None)
+        env = kwargs.pop("env", args[1] if len(args) > 1 else None)
+        return LazyPPO.from_ppo(pretrained_ppo, env=env, **kwargs)
+
+    def __init__(self, *args: Any, pretrained_ppo: str | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+
+
+def lazy_hyperparams(hyperparams: dict[str, Any], config_name: str = "the config") -> dict[str, Any]:
+    """
+    Rewrite rl-zoo hyperparameters of a lazy algorithm so that rl-zoo builds the right environment:
+    ``frame_stack`` becomes per-primitive-step stacking and :class:`LazyActWrapper` (with the config's
+    ``max_skip`` and ``gamma``) is appended to ``env_wrapper``. Unknown keys and configurations that would
+    act on decisions instead of primitive steps are rejected.
+
+    :param hyperparams: One env's entry of the YAML
+    :param config_name: Name used in error messages
+    :return: A new dict for rl-zoo's ExperimentManager / ``create_test_env``
+    :raises ValueError: unknown keys, ``VecFrameStack`` as ``vec_env_wrapper``, reward normalisation
+    """
+    hyperparams = deepcopy(hyperparams)
+    allowed = (set(inspect.signature(LazyPPO.__init__).parameters) - {"self", "env", "_init_setup_model"}) | ZOO_KEYS
+    unknown = sorted(set(hyperparams) - allowed)
+    if unknown:
+        raise ValueError(f"unknown hyperparameter(s) {unknown} for lazy_ppo in {config_name}; allowed: {sorted(allowed)}")
+    vec_wrappers = hyperparams.get("vec_env_wrapper") or []
+    vec_wrappers = vec_wrappers if isinstance(vec_wrappers, list) else [vec_wrappers]
+    for wrapper in vec_wrappers:
+        name = next(iter(wrapper)) if isinstance(wrapper, dict) else str(wrapper)
+        if name.endswith("VecFrameStack"):
+            raise ValueError(
+                f"vec_env_wrapper {name} in {config_name} would stack decisions, not frames: LazyAct repeats actions "
+                "inside each env. Use the frame_stack key instead (it stacks per primitive step inside the env)"
+            )
+    normalize = hyperparams.get("normalize", False)
+    if isinstance(normalize, str):
+        normalize = eval(normalize)  # rl-zoo's own convention for this key
+    if normalize is True or (isinstance(normalize, dict) and normalize.get("norm_reward", True)):
+        raise ValueError(
+            f"normalize={hyperparams.get('normalize')!r} in {config_name} normalises rewards with one scalar gamma per "
+            "decision, which is wrong when decisions span several steps; use "
+            "normalize: \"{'norm_obs': True, 'norm_reward': False}\""
+        )
+    max_skip = hyperparams.get("max_skip", 9)
+    gamma = hyperparams.get("gamma", 0.99)
+    wrappers = hyperparams.get("env_wrapper") or []
+    wrappers = list(wrappers) if isinstance(wrappers, list) else [wrappers]
+    frame_stack = hyperparams.pop("frame_stack", None)
+    if frame_stack:
+        wrappers.append({"sb3_lazyact.common.env_util.stack_frames_last_axis": {"n_stack": frame_stack}})
+    wrappers.append({"sb3_lazyact.common.wrappers.LazyActWrapper": {"max_skip": max_skip, "gamma": gamma}})
+    hyperparams["env_wrapper"] = wrappers
+    return hyperparams
+
+
+def sample_lazy_ppo_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """
+    Optuna sampler for LazyPPO. ``target_skip_ratio`` (the user's constraint) and ``gamma`` (tied to the
+    environment's LazyActWrapper) are not sampled: they stay as in the config.
+
+    :param trial: Optuna trial
+    :param n_actions: Unused (rl-zoo's sampler signature)
+    :param n_envs: Unused
+    :param additional_args: Unused
+    :return: Hyperparameters for LazyPPO
+    """
+    batch_size = 2 ** trial.suggest_int("batch_size_pow", 5, 9)
+    n_steps = 2 ** trial.suggest_int("n_steps_pow", 5, 10)
+    params = {
+        "n_steps": n_steps,
+        "batch_size": min(batch_size, n_steps * n_envs),
+        "learning_rate": trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True),
+        "n_epochs": trial.suggest_categorical("n_epochs", [5, 10, 20]),
+        "gae_lambda": 1.0 - trial.suggest_float("one_minus_gae_lambda", 0.001, 0.2, log=True),
+        "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
+        "ent_coef": trial.suggest_float("ent_coef", 1e-8, 0.05, log=True),
+        "skip_ent_coef": trial.suggest_float("skip_ent_coef", 1e-8, 0.05, log=True),
+        "alpha_lr": trial.suggest_float("alpha_lr", 0.01, 2.0, log=True),
+        "alpha_update_interval": trial.suggest_categorical("alpha_update_interval", [25, 50, 100, 200]),
+    }
+    return params
+
+
+def register() -> None:
+    """Add the lazy algorithms to rl-zoo's tables (idempotent)."""
+    import rl_zoo3.exp_manager
+    import rl_zoo3.hyperparams_opt
+    import rl_zoo3.utils
+
+    rl_zoo3.utils.ALGOS["lazy_ppo"] = ZooLazyPPO
+    rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER["lazy_ppo"] = sample_lazy_ppo_params
+    rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER["lazy_ppo"] = dict
+    try:
+        from minatar.gym import register_envs
+
+        register_envs()
+    except ImportError:
+        pass
+
+
+def _lazy_experiment_manager() -> type:
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    class LazyExperimentManager(ExperimentManager):
+        """rl-zoo's ExperimentManager, building LazyAct environments for the lazy algorithms."""
+
+        def _preprocess_hyperparams(self, hyperparams: dict[str, Any]):  # type: ignore[no-untyped-def]
+            if self.algo in LAZY_ALGOS:
+                hyperparams = lazy_hyperparams(hyperparams, config_name=str(self.config))
+            return super()._preprocess_hyperparams(hyperparams)
+
+    return LazyExperimentManager
+
+
+def _lazy_create_test_env(original: Any) -> Any:
+    def create_test_env(env_id: str, *args: Any, hyperparams: dict[str, Any] | None = None, **kwargs: Any) -> Any:
+        if hyperparams is not None and "max_skip" in hyperparams:
+            hyperparams = lazy_hyperparams(hyperparams, config_name="the saved config.yml")
+        return original(env_id, *args, hyperparams=hyperparams, **kwargs)
+
+    return create_test_env
+
+
+def _with_default_config(argv: list[str]) -> list[str]:
+    argv = list(argv)
+    if "--pretrained-ppo" in argv:
+        index = argv.index("--pretrained-ppo")
+        path = argv[index + 1] if index + 1 < len(argv) else ""
+        if not path or not Path(path).exists():
+            raise SystemExit(f"--pretrained-ppo: no such PPO zip: {path!r}")
+        del argv[index : index + 2]
+        argv += ["--hyperparams", f"pretrained_ppo:{str(Path(path).resolve())!r}"]
+    algo = argv[argv.index("--algo") + 1] if "--algo" in argv else "ppo"
+    if algo in LAZY_ALGOS and not ({"-conf", "--conf-file"} & set(argv)):
+        argv += ["--conf-file", str(CONFIG_DIR / f"{algo}.yml")]
+    return argv
+
+
+def main(argv: list[str] | None = None) -> None:
+    """
+    ``python -m sb3_lazyact.zoo train ...`` runs rl-zoo's ``train`` with the lazy algorithms registered;
+    ``enjoy ...`` runs rl-zoo's ``enjoy``.
+
+    :param argv: ``[command, *rl-zoo flags]`` (default: ``sys.argv[1:]``)
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in ("train", "enjoy"):
+        raise SystemExit("usage: python -m sb3_lazyact.zoo {train,enjoy} --algo lazy_ppo --env ENV_ID [rl-zoo flags]")
+    command, rest = argv[0], argv[1:]
+    register()
+    saved_argv = sys.argv
+    try:
+        if command == "train":
+            import rl_zoo3.train
+
+            rl_zoo3.train.ExperimentManager = _lazy_experiment_manager()  # type: ignore[attr-defined]
+            sys.argv = ["train", *_with_default_config(rest)]
+            rl_zoo3.train.train()
+        else:
+            import rl_zoo3.enjoy
+
+            if not isinstance(getattr(rl_zoo3.enjoy.create_test_env, "__wrapped_lazy__", None), bool):
+                wrapped = _lazy_create_test_env(rl_zoo3.enjoy.create_test_env)
+                wrapped.__wrapped_lazy__ = True  # type: ignore[attr-defined]
+                rl_zoo3.enjoy.create_test_env = wrapped
+            sys.argv = ["enjoy", *rest]
+            rl_zoo3.enjoy.enjoy()
+    finally:
+        sys.argv = saved_argv
+
+
+if __name__ == "__main__":
+    main()

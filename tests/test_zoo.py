@@ -1,0 +1,107 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rl_zoo3")
+
+from sb3_lazyact import LazyPPO
+from sb3_lazyact.zoo import lazy_hyperparams
+
+TINY = ["-n", "1500", "--seed", "0", "--num-threads", "1", "--eval-freq", "-1", "-params", "n_envs:2", "n_steps:32"]
+
+
+def zoo(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    result = subprocess.run([sys.executable, "-m", "sb3_lazyact.zoo", *args], capture_output=True, text=True, timeout=600)
+    if check:
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("logs")
+    zoo("train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(folder), *TINY)
+    return folder
+
+
+def test_train_saves_in_rl_zoo_layout_and_loads_as_lazy_ppo(trained):
+    run = trained / "lazy_ppo" / "CartPole-v1_1"
+    assert (run / "CartPole-v1.zip").exists()
+    assert (run / "CartPole-v1" / "config.yml").exists()
+    model = LazyPPO.load(run / "CartPole-v1.zip")
+    assert model.max_skip == 9 and model.target_skip_ratio == 0.8 and model.gamma == 0.98
+    assert model.num_timesteps >= 1500
+    # the env rl-zoo built was LazyAct-wrapped with Monitor inside: monitor files count primitive steps
+    lengths = np.loadtxt(run / "0.monitor.csv", delimiter=",", skiprows=2, usecols=1, ndmin=1)
+    assert lengths.sum() > 0
+
+
+def test_enjoy_runs_without_a_screen(trained):
+    result = zoo("enjoy", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(trained), "-n", "100", "--no-render")
+    assert "Mean reward" in result.stdout or "Episode Reward" in result.stdout
+
+
+def test_two_trial_optimisation(tmp_path):
+    result = zoo(
+        "train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(tmp_path), "-n", "1000", "--seed", "0",
+        "--num-threads", "1", "-optimize", "--n-trials", "2", "--n-jobs", "1", "--sampler", "random",
+        "--pruner", "none", "--n-evaluations", "1", "--eval-episodes", "2",
+    )  # fmt: skip
+    assert "Number of finished trials:  2" in result.stdout
+    assert "alpha_lr" in result.stdout and "target_skip_ratio" not in result.stdout.split("Best trial")[-1]
+
+
+def test_fine_tune_from_an_rl_zoo_ppo(tmp_path):
+    subprocess.run(
+        [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo", "--env", "CartPole-v1", "-n", "1000", "-f", str(tmp_path),
+         "--seed", "0", "--num-threads", "1"],
+        check=True, capture_output=True, timeout=600,
+    )  # fmt: skip
+    ppo_zip = tmp_path / "ppo" / "CartPole-v1_1" / "CartPole-v1.zip"
+    zoo("train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(tmp_path), *TINY, "--pretrained-ppo", str(ppo_zip))
+    model = LazyPPO.load(tmp_path / "lazy_ppo" / "CartPole-v1_1" / "CartPole-v1.zip")
+    assert model.trainable == "heads" and model.policy.initial_no_skip_prob is not None
+
+
+def test_unknown_algo_and_env(tmp_path):
+    result = zoo("train", "--algo", "lazy_dqn", "--env", "CartPole-v1", "-f", str(tmp_path), check=False)
+    assert result.returncode != 0 and "lazy_dqn" in result.stderr
+    result = zoo("train", "--algo", "lazy_ppo", "--env", "CartPol-v1", "-f", str(tmp_path), check=False)
+    assert result.returncode != 0 and "CartPol-v1" in result.stderr
+
+
+def test_frame_stack_goes_inside_the_lazy_wrapper():
+    hyperparams = lazy_hyperparams(
+        {"env_wrapper": ["stable_baselines3.common.atari_wrappers.AtariWrapper"], "frame_stack": 4, "max_skip": 5}
+    )
+    assert "frame_stack" not in hyperparams
+    assert hyperparams["env_wrapper"] == [
+        "stable_baselines3.common.atari_wrappers.AtariWrapper",
+        {"sb3_lazyact.common.env_util.stack_frames_last_axis": {"n_stack": 4}},
+        {"sb3_lazyact.common.wrappers.LazyActWrapper": {"max_skip": 5, "gamma": 0.99}},
+    ]
+
+
+@pytest.mark.parametrize(
+    "hyperparams, pattern",
+    [
+        ({"vec_env_wrapper": "stable_baselines3.common.vec_env.VecFrameStack"}, "would stack decisions, not frames"),
+        ({"normalize": True}, "normalises rewards with one scalar gamma"),
+        ({"normalize": "{'norm_obs': True}"}, "normalises rewards"),
+        ({"max_skipp": 9}, r"unknown hyperparameter\(s\) \['max_skipp'\] for lazy_ppo"),
+    ],
+)
+def test_configs_that_would_act_on_decisions_or_are_unknown_are_rejected(hyperparams, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        lazy_hyperparams(hyperparams)
+    assert lazy_hyperparams({"normalize": "{'norm_obs': True, 'norm_reward': False}"})
+
+
+def test_ill_typed_yaml_value_names_the_key(tmp_path):
+    result = zoo(
+        "train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(tmp_path), *TINY, "-params", "max_skip:'nine'",
+        check=False,
+    )  # fmt: skip
+    assert result.returncode != 0 and "max_skip" in result.stderr
