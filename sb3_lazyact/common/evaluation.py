@@ -11,8 +11,10 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor, is_vecenv_wrapped
+from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
+from sb3_lazyact.common.deploy import deterministic_actor, quantize_acting_policy
 from sb3_lazyact.common.distributions import split_composite_space
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.wrappers import LazyActWrapper, composite_action_space, decode_inner_action
@@ -34,6 +36,12 @@ class LazyRunner:
     every env then takes the first action of its queue. An episode start clears that env's queue. A plain
     SB3 policy (PPO) is run the same way with k = 0, so it infers at every step.
 
+    Deterministic decisions go through :class:`sb3_lazyact.common.deploy.DeterministicLazyActor` (or
+    ``DeterministicActor`` for a plain policy), a plain module that shares the acting policy's layers and gives
+    the same actions as ``predict`` without building SB3 distribution objects; stochastic ones (and Dict
+    observations, or ``use_actor_module=False``) through the policy's ``_predict``. ``inference_seconds`` times
+    that forward call only, not the conversion of the observations to a tensor nor of the actions back to numpy.
+
     Usage::
 
         runner = LazyRunner(model, n_envs=env.num_envs)
@@ -46,7 +54,10 @@ class LazyRunner:
     :param n_envs: Number of environments the runner acts in
     :param deterministic: Use the mode of the policy instead of sampling
     :param acting_policy: Optional replacement of the policy used for the forward pass (e.g. a quantised
-        copy); it must take the same inputs and give the same outputs
+        copy from :func:`sb3_lazyact.quantize_acting_policy`); it must take the same inputs and give the same
+        outputs
+    :param use_actor_module: Run deterministic decisions through the plain actor module (see above); False
+        uses the policy's ``_predict`` (SB3's path, with its per-call overhead)
     """
 
     def __init__(
@@ -55,14 +66,23 @@ class LazyRunner:
         n_envs: int = 1,
         deterministic: bool = True,
         acting_policy: ActorCriticPolicy | None = None,
+        use_actor_module: bool = True,
     ) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
         self.policy = _policy_of(model)
         self.acting_policy = acting_policy if acting_policy is not None else self.policy
+        self.is_lazy = isinstance(self.policy, LazyActorCriticPolicy)
+        if acting_policy is not None:
+            _check_acting_policy(self.policy, acting_policy)
         self.n_envs = n_envs
         self.deterministic = deterministic
-        self.is_lazy = isinstance(self.policy, LazyActorCriticPolicy)
+        self._actor: nn.Module | None = None
+        if deterministic and use_actor_module and not isinstance(self.acting_policy.observation_space, spaces.Dict):
+            try:
+                self._actor = deterministic_actor(self.acting_policy)
+            except (TypeError, ValueError):  # spaces or options the plain module does not cover: SB3's path
+                self._actor = None
         if self.is_lazy:
             self.max_skip, _ = split_composite_space(self.policy.action_space)
             self.inner_action_space = self.policy.inner_action_space
@@ -93,12 +113,35 @@ class LazyRunner:
         """:return: The number of queued actions of each env"""
         return [len(queue) for queue in self._queues]
 
-    def _decide(self, observations: Any) -> list[tuple[int, Any]]:
+    @property
+    def acting_path(self) -> str:
+        """``"actor_module"`` or ``"predict"``: how decisions are computed (see the class docstring)."""
+        return "predict" if self._actor is None else "actor_module"
+
+    def _forward(self, obs_tensor: Any) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        # The timed region: the network forward (with its preprocessing and the mode / sampling), nothing else
         start = time.perf_counter()
         with th.no_grad():
-            obs_tensor, _ = self.acting_policy.obs_to_tensor(observations)
-            actions = self.acting_policy._predict(obs_tensor, deterministic=self.deterministic).cpu().numpy()
+            if self._actor is None:
+                output: Any = self.acting_policy._predict(obs_tensor, deterministic=self.deterministic)
+            else:
+                output = self._actor(obs_tensor)
         self.inference_seconds += time.perf_counter() - start
+        if isinstance(output, tuple):
+            return output[0].cpu().numpy(), output[1].cpu().numpy()
+        return output.cpu().numpy()
+
+    def _decide(self, observations: Any) -> list[tuple[int, Any]]:
+        with th.no_grad():
+            obs_tensor, _ = self.acting_policy.obs_to_tensor(observations)
+        output = self._forward(obs_tensor)
+        if isinstance(output, tuple):  # DeterministicLazyActor: (k, a)
+            skips, inner_actions = output
+            actions = np.concatenate(
+                [skips.reshape(-1, 1).astype(inner_actions.dtype), inner_actions.reshape(len(skips), -1)], 1
+            )
+        else:
+            actions = output
         self.forward_calls += 1
         self.inferences += len(actions)
         decisions = []
@@ -149,6 +192,23 @@ class LazyRunner:
     def skip_ratio(self) -> float:
         """Fraction of primitive steps at which no network ran."""
         return 0.0 if self.steps == 0 else 1.0 - self.inferences / self.steps
+
+
+def _check_acting_policy(policy: ActorCriticPolicy, acting_policy: ActorCriticPolicy) -> None:
+    if not isinstance(acting_policy, ActorCriticPolicy):
+        raise TypeError(
+            f"acting_policy must be an actor-critic policy (e.g. a quantised copy), got {type(acting_policy).__name__}"
+        )
+    if isinstance(acting_policy, LazyActorCriticPolicy) != isinstance(policy, LazyActorCriticPolicy):
+        raise ValueError(
+            f"acting_policy must be of the same kind as the model's policy: got {type(acting_policy).__name__} "
+            f"for a model with {type(policy).__name__}"
+        )
+    for name in ("observation_space", "action_space"):
+        if getattr(acting_policy, name) != getattr(policy, name):
+            raise ValueError(
+                f"acting_policy {name} mismatch: {getattr(acting_policy, name)} but the model has {getattr(policy, name)}"
+            )
 
 
 def count_inference_flops(model: BaseAlgorithm | ActorCriticPolicy, observation_space: spaces.Space | None = None) -> int:
@@ -231,6 +291,8 @@ def evaluate_lazy_policy(
     count_flops: bool = True,
     acting_policy: ActorCriticPolicy | None = None,
     return_episode_rewards: bool = False,
+    quantize: bool = False,
+    use_actor_module: bool = True,
 ) -> dict[str, Any]:
     """
     Evaluate a LazyPPO (or a plain PPO, every step an inference) on a raw env with :class:`LazyRunner`,
@@ -244,19 +306,30 @@ def evaluate_lazy_policy(
     :param count_flops: Count the FLOPs of one inference with ``torch.utils.flop_counter``
     :param acting_policy: Optional replacement policy for the forward pass (e.g. quantised)
     :param return_episode_rewards: Also return the per-episode rewards and lengths
+    :param quantize: Act with an int8 copy of the policy (:func:`sb3_lazyact.quantize_acting_policy`); cannot be
+        combined with ``acting_policy``. FLOPs are still counted on the float model (``torch.utils.flop_counter``
+        does not count quantised kernels)
+    :param use_actor_module: See :class:`LazyRunner`
     :return: ``mean_reward``, ``std_reward`` (undiscounted primitive returns), ``mean_length``,
         ``skip_ratio``, ``inferences``, ``forward_calls``, ``steps`` (primitive), ``flops_per_inference``,
-        ``flops``, ``inference_seconds``, ``torch_threads`` (and ``episode_rewards``, ``episode_lengths``)
+        ``flops`` (both of the float model), ``inference_seconds``, ``torch_threads``, ``quantized``,
+        ``acting_path`` (and ``episode_rewards``, ``episode_lengths``)
     """
     if isinstance(n_eval_episodes, bool) or not isinstance(n_eval_episodes, int) or n_eval_episodes < 1:
         raise ValueError(f"n_eval_episodes must be an int >= 1, got {n_eval_episodes!r}")
     policy = _policy_of(model)
+    if quantize:
+        if acting_policy is not None:
+            raise ValueError("quantize=True builds its own acting_policy: pass one or the other, got both")
+        acting_policy = quantize_acting_policy(policy)
     vec_env = _as_raw_vec_env(env)
     check_env_matches_model(policy, vec_env)
     is_monitored = is_vecenv_wrapped(vec_env, VecMonitor) or vec_env.env_is_wrapped(Monitor)[0]
 
     n_envs = vec_env.num_envs
-    runner = LazyRunner(policy, n_envs=n_envs, deterministic=deterministic, acting_policy=acting_policy)
+    runner = LazyRunner(
+        policy, n_envs=n_envs, deterministic=deterministic, acting_policy=acting_policy, use_actor_module=use_actor_module
+    )
     episode_rewards: list[float] = []
     episode_lengths: list[int] = []
     episode_counts = np.zeros(n_envs, dtype=int)
@@ -302,8 +375,48 @@ def evaluate_lazy_policy(
         "flops": None if flops_per_inference is None else flops_per_inference * runner.inferences,
         "inference_seconds": runner.inference_seconds,
         "torch_threads": th.get_num_threads(),
+        "quantized": bool(quantize),
+        "acting_path": runner.acting_path,
     }
     if return_episode_rewards:
         result["episode_rewards"] = episode_rewards
         result["episode_lengths"] = episode_lengths
     return result
+
+
+EVALUATION_COLUMNS = (
+    "model",
+    "return (mean +- std)",
+    "mean length",
+    "skip ratio",
+    "inferences",
+    "steps",
+    "FLOPs / inference",
+    "total FLOPs",
+    "inference s",
+)
+
+
+def format_evaluation_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
+    """
+    A markdown table of :func:`evaluate_lazy_policy` results, one row per model.
+
+    :param rows: ``(name, result)`` pairs
+    :return: The table
+    """
+    lines = ["| " + " | ".join(EVALUATION_COLUMNS) + " |", "|" + "---|" * len(EVALUATION_COLUMNS)]
+    for name, result in rows:
+        per_inference = result["flops_per_inference"]
+        cells = [
+            name,
+            f"{result['mean_reward']:.2f} +- {result['std_reward']:.2f}",
+            f"{result['mean_length']:.1f}",
+            f"{result['skip_ratio']:.3f}",
+            str(result["inferences"]),
+            str(result["steps"]),
+            "n/a" if per_inference is None else f"{per_inference:,}",
+            "n/a" if result["flops"] is None else f"{result['flops']:.4g}",
+            f"{result['inference_seconds']:.4f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
