@@ -1,18 +1,124 @@
-"""Command line: ``python -m sb3_lazyact demo``."""
+"""Command line: ``python -m sb3_lazyact demo`` and ``python -m sb3_lazyact eval MODEL.zip --env ENV_ID``."""
 
 import argparse
 import sys
+from pathlib import Path
+from typing import Any
 
 import torch as th
 
 
-def main(argv: list[str] | None = None) -> int:
-    """
-    Entry point of ``python -m sb3_lazyact``.
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an int >= 1, got {text!r}")
+    return value
 
-    :param argv: Arguments (default: ``sys.argv[1:]``)
-    :return: Exit status
+
+class CommandError(Exception):
+    """A user error of the command line: printed without a traceback, exit status 2."""
+
+
+def _existing_zip(path: str, what: str) -> str:
+    # SB3 appends ".zip" to a path without it
+    if not (Path(path).is_file() or Path(path + ".zip").is_file()):
+        raise CommandError(f"{what} {path} does not exist")
+    return path
+
+
+def make_raw_env(env_id: str, seed: int | None = None) -> Any:
     """
+    The raw (not LazyAct-wrapped) env of a gymnasium id, monitored, in a one-env ``DummyVecEnv``; MinAtar ids
+    (``MinAtar/...``) are registered first.
+
+    :param env_id: Gymnasium env id
+    :param seed: Seed of the first reset (None: unseeded)
+    :return: The VecEnv
+    """
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    if env_id.startswith("MinAtar/") and env_id not in gym.registry:
+        try:
+            from minatar.gym import register_envs
+        except ImportError as error:
+            raise CommandError(f"--env {env_id} needs the minatar package (pip install minatar): {error}") from error
+        register_envs()
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as error:
+        raise CommandError(f"--env {env_id!r} cannot be made: {error}") from error
+    vec_env = DummyVecEnv([lambda: Monitor(env)])
+    if seed is not None:
+        vec_env.seed(seed)
+    return vec_env
+
+
+def run_eval(args: argparse.Namespace) -> str:
+    """
+    The ``eval`` subcommand: evaluate a LazyPPO (and optionally a plain PPO beside it) on the raw env.
+
+    :param args: Parsed arguments
+    :return: The report to print
+    :raises CommandError: for a missing or wrong model file, an unknown env or mismatched spaces
+    """
+    from stable_baselines3 import PPO
+
+    from sb3_lazyact.common.evaluation import evaluate_lazy_policy, format_evaluation_table
+    from sb3_lazyact.common.policies import LazyActorCriticPolicy
+    from sb3_lazyact.ppo import LazyPPO
+
+    try:
+        model = LazyPPO.load(_existing_zip(args.model, "MODEL"), device="cpu")
+    except ValueError as error:
+        raise CommandError(str(error)) from error
+    baseline = None
+    if args.baseline is not None:
+        try:
+            baseline = PPO.load(_existing_zip(args.baseline, "--baseline"), device="cpu")
+        except ValueError as error:
+            raise CommandError(f"--baseline: {error}") from error
+        if isinstance(baseline.policy, LazyActorCriticPolicy):
+            raise CommandError(f"--baseline must be a plain PPO model, {args.baseline} is a LazyPPO model")
+
+    suffix = " (int8)" if args.quantize else ""
+    options = dict(n_eval_episodes=args.episodes, deterministic=not args.stochastic, quantize=args.quantize)
+    rows = []
+    try:
+        rows.append(("LazyPPO" + suffix, evaluate_lazy_policy(model, make_raw_env(args.env, args.seed), **options)))
+        if baseline is not None:
+            rows.append(("PPO" + suffix, evaluate_lazy_policy(baseline, make_raw_env(args.env, args.seed), **options)))
+    except ValueError as error:
+        raise CommandError(str(error)) from error
+
+    mode = "stochastic" if args.stochastic else "deterministic"
+    quantized = ", int8 dynamic quantisation of the Linear layers" if args.quantize else ""
+    lines = [
+        f"{args.model} on {args.env}: {args.episodes} episodes, {mode}, env seed {args.seed}, "
+        f"torch threads {th.get_num_threads()}{quantized}",
+        "",
+        format_evaluation_table(rows),
+    ]
+    if baseline is not None:
+        lazy, ppo = rows[0][1], rows[1][1]
+        flops_ratio = lazy["flops"] / ppo["flops"]
+        time_ratio = lazy["inference_seconds"] / ppo["inference_seconds"] if ppo["inference_seconds"] > 0 else float("nan")
+        lines += [
+            "",
+            f"LazyPPO / PPO: FLOPs {flops_ratio:.3f}, inference time {time_ratio:.3f} "
+            f"(physical limit 1 - SR = {1.0 - lazy['skip_ratio']:.3f} at equal episode lengths)",
+        ]
+    if args.quantize:
+        lines += ["", "FLOPs are those of the float model: torch.utils.flop_counter does not count int8 kernels."]
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """:return: The parser of ``python -m sb3_lazyact``"""
     parser = argparse.ArgumentParser(prog="python -m sb3_lazyact", description="sb3-lazyact command line")
     commands = parser.add_subparsers(dest="command", required=True)
     demo = commands.add_parser("demo", help="pre-train PPO on CartPole-v1, convert to LazyPPO, fine-tune, evaluate")
@@ -21,9 +127,32 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--pretrain-timesteps", type=int, default=100_000)
     demo.add_argument("--finetune-timesteps", type=int, default=100_000)
     demo.add_argument("--episodes", type=int, default=20)
-    demo.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on small shared machines)")
-    args = parser.parse_args(argv)
+    demo.add_argument("--threads", type=_positive_int, default=1, help="torch threads (1 is fastest on small shared machines)")
 
+    evaluate = commands.add_parser(
+        "eval",
+        help="evaluate a saved LazyPPO on the raw env: return, skip ratio, inferences, FLOPs, inference time",
+        description="Evaluate a saved LazyPPO model on the raw env (gym.make(ENV)) with the action-queue runner.",
+    )
+    evaluate.add_argument("model", metavar="MODEL.zip", help="a LazyPPO model saved with model.save()")
+    evaluate.add_argument("--env", required=True, help="gymnasium env id (MinAtar/... ids are registered for you)")
+    evaluate.add_argument("--episodes", type=_positive_int, default=10, help="episodes to run (default 10)")
+    evaluate.add_argument("--baseline", metavar="PPO.zip", help="a plain SB3 PPO model to evaluate beside it")
+    evaluate.add_argument("--quantize", action="store_true", help="act with int8 dynamic quantisation of the Linear layers")
+    evaluate.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the mode")
+    evaluate.add_argument("--seed", type=int, default=0, help="seed of the env's first reset (default 0)")
+    evaluate.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """
+    Entry point of ``python -m sb3_lazyact``.
+
+    :param argv: Arguments (default: ``sys.argv[1:]``)
+    :return: Exit status (2 for a user error, printed without a traceback)
+    """
+    args = build_parser().parse_args(argv)
     th.set_num_threads(args.threads)
     if args.command == "demo":
         from sb3_lazyact.quickstart import format_demo, run_demo
@@ -36,6 +165,12 @@ def main(argv: list[str] | None = None) -> int:
             n_eval_episodes=args.episodes,
         )
         print(format_demo(result))
+    elif args.command == "eval":
+        try:
+            print(run_eval(args))
+        except CommandError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
     return 0
 
 
