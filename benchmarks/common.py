@@ -44,3 +44,25 @@ def write_results(name: str, markdown: str, raw: dict[str, Any]) -> tuple[Path, 
     md_path.write_text(markdown.rstrip() + "\n\n" + header + "\n")
     json_path.write_text(json.dumps(raw, indent=2, default=float) + "\n")
     return md_path, json_path
+
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+def update_readme(section: str, markdown: str) -> bool:
+    """
+    Replace the README's text between ``<!-- section:start -->`` and ``<!-- section:end -->`` (so that the
+    README quotes exactly what the script wrote).
+
+    :param section: Marker name
+    :param markdown: New text
+    :return: Whether the markers were found
+    """
+    start, end = f"<!-- {section}:start -->", f"<!-- {section}:end -->"
+    text = README.read_text()
+    if start not in text or end not in text:
+        return False
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    README.write_text(f"{head}{start}\n{markdown.rstrip()}\n{end}{tail}")
+    return True

@@ -25,7 +25,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from torch.nn import functional as F
 
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
-from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, skip_ratio
+from sb3_lazyact.common.lagrangian import (
+    LagrangianCallback,
+    PIDLagrangianCallback,
+    check_target_skip_ratio,
+    skip_ratio,
+)
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.wrappers import (
     LAZYACT_INFO_KEY,
@@ -92,6 +97,9 @@ class LazyPPO(OnPolicyAlgorithm):
     :param alpha_lr: eta, the step size of the multiplier
     :param alpha_update_interval: Gradient steps between two multiplier adjustments (the paper: 100)
     :param initial_alpha: Starting value of alpha
+    :param alpha_kp: Proportional gain; with ``alpha_kp`` or ``alpha_kd`` > 0 the multiplier is a PID Lagrangian
+        (:class:`sb3_lazyact.common.lagrangian.PIDLagrangianCallback`) whose integral gain is ``alpha_lr``
+    :param alpha_kd: Derivative gain of the PID Lagrangian
     :param cost_type: ``"ratio"``: cost per decision ``1 - (1 - eps) * n`` (zero on average exactly at the
         target, neutral to episode length); ``"constant"``: 1 per decision (the authors' form)
     :param cost_horizon: ``"discounted"``: the cost critic sums future decision costs with ``gamma^n``, like the
@@ -108,8 +116,6 @@ class LazyPPO(OnPolicyAlgorithm):
         with the reward advantage ``A_R`` alone (the decision cost does not depend on a given k, so its
         advantage only adds variance to the action's gradient). False: one clipped ratio of the joint
         probability with the Lagrangian advantage (the LazyAct paper's form)
-    :param normalize_advantage_per_critic: Standardise the reward and the cost advantages separately (per
-        mini-batch) before combining them, so that alpha trades them in comparable units
     (the other parameters are those of SB3's ``PPO``; ``n_steps`` counts decisions)
     """
 
@@ -130,6 +136,8 @@ class LazyPPO(OnPolicyAlgorithm):
         alpha_lr: float = 0.05,
         alpha_update_interval: int = 100,
         initial_alpha: float = 0.0,
+        alpha_kp: float = 0.0,
+        alpha_kd: float = 0.0,
         cost_type: str = "ratio",
         cost_horizon: str = "myopic",
         lagrangian_callback: LagrangianCallback | None = None,
@@ -150,7 +158,6 @@ class LazyPPO(OnPolicyAlgorithm):
         target_kl: float | None = None,
         trainable: str = "all",
         factored_policy_loss: bool = True,
-        normalize_advantage_per_critic: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -169,12 +176,22 @@ class LazyPPO(OnPolicyAlgorithm):
             raise ValueError(f"trainable must be one of {TRAINABLE_CHOICES}, got {trainable!r}")
         if lagrangian_callback is None:
             check_target_skip_ratio(target_skip_ratio, self.max_skip)
-            lagrangian_callback = LagrangianCallback(
-                target_skip_ratio=target_skip_ratio,
-                alpha_lr=alpha_lr,
-                update_interval=alpha_update_interval,
-                initial_alpha=initial_alpha,
-            )
+            if alpha_kp or alpha_kd:
+                lagrangian_callback = PIDLagrangianCallback(
+                    target_skip_ratio=target_skip_ratio,
+                    kp=alpha_kp,
+                    ki=alpha_lr,
+                    kd=alpha_kd,
+                    update_interval=alpha_update_interval,
+                    initial_alpha=initial_alpha,
+                )
+            else:
+                lagrangian_callback = LagrangianCallback(
+                    target_skip_ratio=target_skip_ratio,
+                    alpha_lr=alpha_lr,
+                    update_interval=alpha_update_interval,
+                    initial_alpha=initial_alpha,
+                )
         elif not isinstance(lagrangian_callback, LagrangianCallback):
             raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
         else:
@@ -189,7 +206,6 @@ class LazyPPO(OnPolicyAlgorithm):
         self.trainable = trainable
         self.skip_ent_coef = skip_ent_coef
         self.factored_policy_loss = factored_policy_loss
-        self.normalize_advantage_per_critic = normalize_advantage_per_critic
         self.cost_vf_coef = cost_vf_coef
         self._n_gradient_steps = 0
         self._num_decisions = 0
@@ -491,12 +507,8 @@ class LazyPPO(OnPolicyAlgorithm):
                 cost_values = cost_values.flatten()
                 log_prob = skip_log_prob + action_log_prob
                 reward_advantages = rollout_data.advantages
-                cost_advantages = rollout_data.cost_advantages
-                if self.normalize_advantage_per_critic and len(reward_advantages) > 1:
-                    reward_advantages = (reward_advantages - reward_advantages.mean()) / (reward_advantages.std() + 1e-8)
-                    cost_advantages = (cost_advantages - cost_advantages.mean()) / (cost_advantages.std() + 1e-8)
                 # Lagrangian advantage, scaled by 1 / (1 + alpha) to keep its scale while alpha moves
-                lagrangian_advantages = (reward_advantages - alpha * cost_advantages) / (1.0 + alpha)
+                lagrangian_advantages = (reward_advantages - alpha * rollout_data.cost_advantages) / (1.0 + alpha)
                 if self.factored_policy_loss:
                     # The decision cost depends on k only: the action factor learns from the reward advantage,
                     # the skip factor from the Lagrangian one; each factor has its own clipped ratio
