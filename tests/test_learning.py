@@ -6,7 +6,9 @@ benchmarks/results/cartpole_finetune.md.
 """
 
 import gymnasium as gym
+import numpy as np
 import pytest
+import torch as th
 
 from sb3_lazyact import evaluate_lazy_policy, skip_ratio
 from sb3_lazyact.quickstart import ENV_ID, finetune_lazy, pretrain_ppo
@@ -22,8 +24,13 @@ def pretrained():
 
 def test_constraint_moves_the_skip_ratio_from_zero_to_the_target(pretrained):
     model = finetune_lazy(pretrained, target_skip_ratio=0.5, total_timesteps=0, seed=0)
-    start = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=3, count_flops=False, deterministic=False)
-    assert start["skip_ratio"] < 0.1, "the converted policy starts by skipping almost nothing"
+    start = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=3, count_flops=False)
+    assert start["skip_ratio"] == 0.0 and start["mean_reward"] >= 475, "the converted policy acts as the PPO did"
+    # expected skip ratio of the stochastic policy at the start: E[k] / (E[k] + 1) < 0.1
+    obs = th.as_tensor(np.random.default_rng(0).uniform(-0.2, 0.2, size=(256, 4)), dtype=th.float32)
+    probs = model.policy.get_distribution(obs).skip_distribution.distribution.probs
+    mean_skip = (probs * th.arange(probs.shape[1])).sum(dim=1).mean().item()
+    assert mean_skip / (mean_skip + 1) < 0.1, "the converted policy starts by skipping almost nothing"
     model.learn(60_000, reset_num_timesteps=False)
     result = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=10, count_flops=False)
     assert model.alpha > 0, "the multiplier had to rise to push the skip ratio up"
