@@ -19,11 +19,31 @@ from sb3_lazyact.common.distributions import split_composite_space
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.wrappers import LazyActWrapper, composite_action_space, decode_inner_action
 
+LAZY_ACTING_ATTRIBUTES = ("max_skip", "inner_action_space", "observation_space", "action_space", "obs_to_tensor", "_predict")
+
+
+def is_lazy_acting(policy: Any) -> bool:
+    """
+    Whether the runner treats ``policy`` as a lazy policy: a LazyAct policy, or any other policy exposing the
+    lazy-acting interface (e.g. TempoDQN's): ``max_skip``, ``inner_action_space``, ``observation_space``,
+    ``action_space`` (``composite_action_space(inner_action_space, max_skip)``), ``obs_to_tensor`` and
+    ``_predict(obs_tensor, deterministic)`` returning flat actions ``[k, *a]``.
+
+    :param policy: The policy
+    :return: True for a lazy policy
+    """
+    if isinstance(policy, LazyActorCriticPolicy):
+        return True
+    return not isinstance(policy, ActorCriticPolicy) and all(hasattr(policy, name) for name in LAZY_ACTING_ATTRIBUTES)
+
 
 def _policy_of(model: BaseAlgorithm | ActorCriticPolicy) -> ActorCriticPolicy:
     policy = model.policy if isinstance(model, BaseAlgorithm) else model
-    if not isinstance(policy, ActorCriticPolicy):
-        raise TypeError(f"model must be a LazyPPO or PPO model (or an actor-critic policy), got {type(model).__name__}")
+    if not isinstance(policy, ActorCriticPolicy) and not is_lazy_acting(policy):
+        raise TypeError(
+            f"model must be a LazyPPO or PPO model (or an actor-critic policy), or a policy with the lazy-acting "
+            f"interface ({', '.join(LAZY_ACTING_ATTRIBUTES)}) such as TempoDQN's, got {type(model).__name__}"
+        )
     return policy
 
 
@@ -72,7 +92,7 @@ class LazyRunner:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
         self.policy = _policy_of(model)
         self.acting_policy = acting_policy if acting_policy is not None else self.policy
-        self.is_lazy = isinstance(self.policy, LazyActorCriticPolicy)
+        self.is_lazy = is_lazy_acting(self.policy)
         if acting_policy is not None:
             _check_acting_policy(self.policy, acting_policy)
         self.n_envs = n_envs
@@ -268,7 +288,7 @@ def check_env_matches_model(policy: ActorCriticPolicy, env: VecEnv) -> None:
         raise ValueError(
             f"observation_space mismatch: the model expects {policy.observation_space}, the env has {env.observation_space}"
         )
-    if isinstance(policy, LazyActorCriticPolicy):
+    if is_lazy_acting(policy):
         max_skip, _ = split_composite_space(policy.action_space)
         try:
             expected = composite_action_space(env.action_space, max_skip)
