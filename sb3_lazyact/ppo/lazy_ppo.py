@@ -116,6 +116,8 @@ class LazyPPO(OnPolicyAlgorithm):
         with the reward advantage ``A_R`` alone (the decision cost does not depend on a given k, so its
         advantage only adds variance to the action's gradient). False: one clipped ratio of the joint
         probability with the Lagrangian advantage (the LazyAct paper's form)
+    :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (its gradient carries
+        a weaker signal than the action head's: the effect of a skip length shows only in later rewards)
     (the other parameters are those of SB3's ``PPO``; ``n_steps`` counts decisions)
     """
 
@@ -158,6 +160,7 @@ class LazyPPO(OnPolicyAlgorithm):
         target_kl: float | None = None,
         trainable: str = "all",
         factored_policy_loss: bool = True,
+        skip_lr_scale: float = 1.0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -206,6 +209,9 @@ class LazyPPO(OnPolicyAlgorithm):
         self.trainable = trainable
         self.skip_ent_coef = skip_ent_coef
         self.factored_policy_loss = factored_policy_loss
+        if isinstance(skip_lr_scale, bool) or not isinstance(skip_lr_scale, (int, float)) or not skip_lr_scale > 0:
+            raise ValueError(f"skip_lr_scale must be a float > 0, got {skip_lr_scale!r}")
+        self.skip_lr_scale = float(skip_lr_scale)
         self.cost_vf_coef = cost_vf_coef
         self._n_gradient_steps = 0
         self._num_decisions = 0
@@ -363,12 +369,31 @@ class LazyPPO(OnPolicyAlgorithm):
         return params
 
     def _apply_trainable(self) -> None:
-        trainable = {id(p) for p in self.trainable_parameters()}
+        trainable = self.trainable_parameters()
+        trainable_ids = {id(p) for p in trainable}
         for param in self.policy.parameters():
-            param.requires_grad_(id(param) in trainable)
+            param.requires_grad_(id(param) in trainable_ids)
+        skip_ids = {id(p) for p in self.policy.skip_net.parameters()}
+        groups = [
+            {"params": [p for p in trainable if id(p) not in skip_ids], "lr_scale": 1.0},
+            {"params": [p for p in trainable if id(p) in skip_ids], "lr_scale": self.skip_lr_scale},
+        ]
         self.policy.optimizer = self.policy.optimizer_class(  # type: ignore[call-arg]
-            self.trainable_parameters(), lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
+            groups, lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
         )
+        self._set_learning_rate(self.policy.optimizer, self.lr_schedule(1))
+
+    @staticmethod
+    def _set_learning_rate(optimizer: th.optim.Optimizer, learning_rate: float) -> None:
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate * group.get("lr_scale", 1.0)
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        """Set the scheduled learning rate, times ``skip_lr_scale`` for the skip head's parameter group."""
+        learning_rate = self.lr_schedule(self._current_progress_remaining)
+        self.logger.record("train/learning_rate", learning_rate)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            self._set_learning_rate(optimizer, learning_rate)
 
     @property
     def alpha(self) -> float:
