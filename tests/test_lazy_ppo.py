@@ -270,3 +270,16 @@ def test_training_is_reproducible_with_a_seed():
     b = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=3, seed=3, **SMALL).learn(200)
     for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=False):
         th.testing.assert_close(p, q)
+
+
+def test_skip_head_learning_rate_scale():
+    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=2, learning_rate=1e-3, skip_lr_scale=4.0, **SMALL)
+    groups = model.policy.optimizer.param_groups
+    skip_ids = {id(p) for p in model.policy.skip_net.parameters()}
+    (skip_group,) = [g for g in groups if {id(p) for p in g["params"]} == skip_ids]
+    assert skip_group["lr"] == pytest.approx(4e-3)
+    assert all(g["lr"] == pytest.approx(1e-3) for g in groups if g is not skip_group)
+    model.learn(100)
+    assert skip_group["lr"] == pytest.approx(4e-3)
+    with pytest.raises(ValueError, match="skip_lr_scale must be a float > 0, got 0"):
+        LazyPPO("MlpPolicy", "CartPole-v1", skip_lr_scale=0)

@@ -46,3 +46,20 @@ def test_issue_criterion(pretrained, target, min_skip_ratio):
     result = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=20, count_flops=False)
     assert result["skip_ratio"] >= min_skip_ratio
     assert result["mean_reward"] >= 475
+
+
+def test_reward_alone_teaches_the_skip_head_when_skipping_costs_return():
+    # TargetEnv pays 1 for matching a fresh random sign each step, so every repeated step earns 0.5 on
+    # average: an unconstrained learner must learn to stop skipping (k = 0), starting from a uniform skip head
+    from sb3_lazyact import LazyPPO, make_lazy_vec_env
+
+    from .envs import TargetEnv
+
+    env = make_lazy_vec_env(TargetEnv, n_envs=4, max_skip=4, gamma=0.9, seed=0)
+    model = LazyPPO("MlpPolicy", env, max_skip=4, gamma=0.9, n_steps=64, batch_size=64, skip_lr_scale=5.0, seed=0)
+    start = evaluate_lazy_policy(model, TargetEnv(), n_eval_episodes=5, count_flops=False, deterministic=False)
+    assert start["skip_ratio"] > 0.5
+    model.learn(80_000)
+    result = evaluate_lazy_policy(model, TargetEnv(), n_eval_episodes=20, count_flops=False)
+    assert result["skip_ratio"] < 0.1
+    assert result["mean_reward"] >= 47
