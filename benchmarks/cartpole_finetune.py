@@ -13,7 +13,7 @@ import time
 import numpy as np
 import torch as th
 
-from benchmarks.common import update_readme, write_results
+from benchmarks.common import command_line, update_readme, write_results
 from sb3_lazyact.common.evaluation import evaluate_lazy_policy
 from sb3_lazyact.quickstart import ENV_ID, FINETUNE_KWARGS, finetune_lazy, pretrain_ppo
 
@@ -97,8 +97,10 @@ def main() -> None:
     lines += ["", "Fine-tuning hyperparameters: `" + repr({**FINETUNE_KWARGS, **overrides}) + "`"]
     paths = write_results(args.name, "\n".join(lines), dict(args=vars(args), runs=runs))
     if args.name == "cartpole_finetune":
-        summary = [line for line in lines if line.startswith("|") or line.startswith("- target")]
-        update_readme("cartpole_finetune", "\n".join(summary))
+        summary = (
+            [line for line in lines if line.startswith("|")] + [""] + [line for line in lines if line.startswith("- target")]
+        )
+        update_readme("cartpole_finetune", f"`{command_line()}`\n\n" + "\n".join(summary))
     print("wrote", *paths)
 
 

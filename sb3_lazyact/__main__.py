@@ -1,4 +1,7 @@
-"""Command line: ``python -m sb3_lazyact demo`` and ``python -m sb3_lazyact eval MODEL.zip --env ENV_ID``."""
+"""
+Command line (also installed as ``sb3-lazyact``): ``demo``, ``eval MODEL.zip --env ENV_ID``, and rl-zoo's
+``train`` / ``enjoy`` with the lazy algorithms registered.
+"""
 
 import argparse
 import sys
@@ -121,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     """:return: The parser of ``python -m sb3_lazyact``"""
     parser = argparse.ArgumentParser(prog="python -m sb3_lazyact", description="sb3-lazyact command line")
     commands = parser.add_subparsers(dest="command", required=True)
+    commands.add_parser("train", help="rl-zoo training with lazy_ppo registered (rl-zoo's flags; see sb3_lazyact.zoo)")
+    commands.add_parser("enjoy", help="rl-zoo's enjoy with lazy_ppo registered (rl-zoo's flags)")
     demo = commands.add_parser("demo", help="pre-train PPO on CartPole-v1, convert to LazyPPO, fine-tune, evaluate")
     demo.add_argument("--target-skip-ratio", type=float, default=0.8)
     demo.add_argument("--seed", type=int, default=0)
@@ -152,6 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     :param argv: Arguments (default: ``sys.argv[1:]``)
     :return: Exit status (2 for a user error, printed without a traceback)
     """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("train", "enjoy"):
+        # rl-zoo's own command lines (see sb3_lazyact.zoo): its flags are parsed by rl-zoo
+        from sb3_lazyact.zoo import main as zoo_main
+
+        zoo_main(argv)
+        return 0
     args = build_parser().parse_args(argv)
     th.set_num_threads(args.threads)
     if args.command == "demo":

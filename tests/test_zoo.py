@@ -105,3 +105,14 @@ def test_ill_typed_yaml_value_names_the_key(tmp_path):
         check=False,
     )  # fmt: skip
     assert result.returncode != 0 and "max_skip" in result.stderr
+
+
+def test_sb3_lazyact_command_dispatches_train_to_rl_zoo(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "sb3_lazyact", "train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(tmp_path), *TINY],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert LazyPPO.load(tmp_path / "lazy_ppo" / "CartPole-v1_1" / "CartPole-v1.zip").max_skip == 9
