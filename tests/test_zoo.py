@@ -108,9 +108,9 @@ def test_ill_typed_yaml_value_names_the_key(tmp_path):
 
 
 def test_sb3_lazyact_command_dispatches_train_to_rl_zoo(tmp_path):
+    command = [sys.executable, "-m", "sb3_lazyact", "train", "--algo", "lazy_ppo", "--env", "CartPole-v1"]
     result = subprocess.run(
-        [sys.executable, "-m", "sb3_lazyact", "train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(tmp_path)]
-        + TINY,
+        [*command, "-f", str(tmp_path), *TINY],
         capture_output=True,
         text=True,
         timeout=600,
