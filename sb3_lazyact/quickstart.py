@@ -27,12 +27,13 @@ PRETRAIN_KWARGS: dict[str, Any] = dict(
     clip_range=lambda progress: 0.2 * progress,
 )
 
-# Constrained fine-tuning (see benchmarks/cartpole_finetune.py for how they compare across seeds)
+# Constrained fine-tuning (benchmarks/results/tune_*.md compare variants over 5 seeds; this is the best found)
 FINETUNE_KWARGS: dict[str, Any] = dict(
     n_steps=64,
     batch_size=256,
     n_epochs=10,
-    learning_rate=2e-3,
+    learning_rate=1e-3,
+    skip_lr_scale=5.0,
     clip_range=0.2,
     alpha_lr=0.5,
     alpha_update_interval=100,

@@ -20,6 +20,7 @@ CartPole-v1:
   alpha_lr: 0.5
   alpha_update_interval: 100
   skip_ent_coef: 0.01
+  skip_lr_scale: 5.0
 
 Acrobot-v1:
   n_envs: 16
@@ -35,6 +36,7 @@ Acrobot-v1:
   target_skip_ratio: 0.8
   alpha_lr: 0.5
   alpha_update_interval: 100
+  skip_lr_scale: 5.0
 
 LunarLander-v3:
   n_envs: 16
@@ -50,6 +52,7 @@ LunarLander-v3:
   target_skip_ratio: 0.8
   alpha_lr: 0.5
   alpha_update_interval: 100
+  skip_lr_scale: 5.0
 
 MinAtar/Breakout-v1:
   n_envs: 8
@@ -67,6 +70,7 @@ MinAtar/Breakout-v1:
   target_skip_ratio: 0.8
   alpha_lr: 0.5
   alpha_update_interval: 100
+  skip_lr_scale: 5.0
 
 # The paper's six Atari games (Alien, BankHeist, BeamRider, Breakout, Pong, Riverraid) use this entry,
 # e.g. --env BreakoutNoFrameskip-v4. AtariWrapper and the 4-frame stack run per primitive step inside
@@ -89,3 +93,4 @@ atari:
   target_skip_ratio: 0.8
   alpha_lr: 0.5
   alpha_update_interval: 100
+  skip_lr_scale: 5.0
