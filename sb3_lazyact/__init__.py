@@ -6,6 +6,7 @@ from sb3_lazyact.common.evaluation import LazyRunner, count_inference_flops, eva
 from sb3_lazyact.common.lagrangian import LagrangianCallback, skip_ratio
 from sb3_lazyact.common.torch_layers import MinAtarCNN
 from sb3_lazyact.common.wrappers import LazyActWrapper
+from sb3_lazyact.mappo import LazyMAPPO
 from sb3_lazyact.ppo import LazyPPO
 from sb3_lazyact.version import __version__
 
@@ -13,6 +14,7 @@ __all__ = [
     "DeterministicLazyActor",
     "LagrangianCallback",
     "LazyActWrapper",
+    "LazyMAPPO",
     "LazyPPO",
     "LazyRunner",
     "MinAtarCNN",

@@ -1,0 +1,5 @@
+from sb3_lazyact.mappo.mappo import LazyMAPPO
+from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
+from sb3_lazyact.mappo.vec_env import ParallelEnvPool
+
+__all__ = ["LazyMAPPO", "LazyMAPPOPolicy", "ParallelEnvPool"]

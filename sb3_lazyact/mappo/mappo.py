@@ -1,0 +1,645 @@
+"""LazyMAPPO: parameter-shared MAPPO whose agents learn when they may skip running their network."""
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.logger import Logger, configure
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.utils import explained_variance, safe_mean
+from torch.nn import functional as F
+
+from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, skip_ratio
+from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
+from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
+from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
+from sb3_lazyact.mappo.vec_env import ParallelEnvPool
+
+SelfLazyMAPPO = TypeVar("SelfLazyMAPPO", bound="LazyMAPPO")
+
+COST_HORIZONS = ("myopic", "discounted")
+
+
+@dataclass
+class PendingDecision:
+    """An agent's decision whose action queue has not run out yet."""
+
+    observation: np.ndarray
+    critic_input: np.ndarray
+    action: np.ndarray
+    env_action: Any
+    mask: np.ndarray | None
+    value: float
+    cost_value: float
+    skip_log_prob: float
+    action_log_prob: float
+    planned_steps: int
+    episode_start: bool
+    start_time: int
+    reward: float = 0.0
+    steps: int = 0
+
+
+class LazyMAPPO:
+    """
+    MAPPO (centralised critic, decentralised actors sharing their parameters) with LazyAct skip heads, on a
+    PettingZoo ParallelEnv with homogeneous agents.
+
+    Each agent has its own action queue. At each primitive step only the agents whose queue is empty run the
+    actor (one batched forward over all of them, across envs); a decision ``(k, a)`` fills the agent's queue
+    with ``k + 1`` copies of ``a`` and the other agents repeat their queued action. Each decision is a semi-MDP
+    transition of its agent: reward ``sum_i gamma^i r_i`` over its n primitive steps, discount ``gamma^n`` and
+    cost ``1 - (1 - eps) * n`` (the ratio cost of :class:`sb3_lazyact.LazyPPO`). Where the env gives action
+    masks (``observation["action_mask"]`` or ``info["action_mask"]``) and a queued action becomes unavailable,
+    the queue is cleared and the agent decides afresh (an inference like any other). The Lagrange multiplier
+    alpha follows :class:`sb3_lazyact.LagrangianCallback` (once per ``alpha_update_interval`` gradient steps).
+    ``max_skip=0`` is plain MAPPO with the same code.
+
+    Environments: ``env_fn`` is called ``n_envs`` times and the copies are stepped in a loop by
+    :class:`sb3_lazyact.mappo.vec_env.ParallelEnvPool`. SuperSuit's ``MarkovVectorEnv`` is not used: it makes
+    every agent act at every step (agents here decide at different primitive steps), never flags truncation (so
+    max_cycles could not be bootstrapped) and with ``black_death_v3`` its episodes do not end (SuperSuit 3.11).
+    Here truncation is bootstrapped with ``gamma^n V(s_end)``; an agent that terminates (dies) mid-episode
+    makes no decision after its last one (which ends with ``done``), so it is masked out of every loss, and its
+    slot of the fallback global state is zero; an env is reset when all its agents are done. Agents that
+    *appear* mid-episode are not supported (a ``RuntimeError`` says so).
+
+    Centralised critic input, per agent: ``[agent observation, global state, fraction of the env's possible
+    agents whose queue is non-empty, onehot(agent) if use_agent_id]``; the global state is ``env.state()``
+    where the env has one, else all agents' observations concatenated in ``possible_agents`` order (zeros for
+    dead agents). Value normalisation (``normalize_value``, MAPPO's ValueNorm) keeps a running mean / std of
+    the reward returns and trains V on normalised targets.
+
+    Units: ``total_timesteps`` and ``num_timesteps`` count primitive steps of the vectorised env (one step of
+    each env copy counts 1, whatever its number of agents); ``n_steps`` is the rollout length in primitive
+    steps per env. ``num_decisions`` counts agent decisions (actor inference rows). At the end of a rollout
+    the pending queues are cleared, so a decision there is cut short (recorded with the steps it ran,
+    bootstrapped with V of the state reached); with ``n_steps`` much larger than ``max_skip`` this is rare.
+
+    :param policy: ``"MlpPolicy"`` or a :class:`sb3_lazyact.mappo.policies.LazyMAPPOPolicy` subclass
+    :param env_fn: Returns a new PettingZoo ParallelEnv
+    :param n_envs: Number of env copies
+    :param max_skip: K, the largest skip length
+    :param target_skip_ratio: eps, in ``[0, K / (K + 1))``; 0 keeps alpha at 0
+    :param alpha_lr: Step size of the multiplier
+    :param alpha_update_interval: Gradient steps between two multiplier adjustments
+    :param initial_alpha: Starting alpha
+    :param cost_horizon: ``"myopic"`` (cost advantage ``c_t - C(s_t)``) or ``"discounted"``
+    :param learning_rate: Adam learning rate
+    :param n_steps: Primitive steps per env per rollout
+    :param batch_size: Decisions per mini-batch
+    :param n_epochs: Epochs per rollout
+    :param gamma: Discount per primitive step
+    :param gae_lambda: GAE lambda (over decisions)
+    :param clip_range: PPO clipping
+    :param ent_coef: Entropy coefficient of the action factor
+    :param skip_ent_coef: Entropy coefficient of the skip factor
+    :param vf_coef: Reward value loss coefficient
+    :param cost_vf_coef: Cost value loss coefficient
+    :param max_grad_norm: Gradient clipping
+    :param normalize_value: Value normalisation of the reward critic
+    :param normalize_advantage: Normalise advantages per mini-batch
+    :param use_agent_id: Append the agent's one-hot id to the critic input
+    :param policy_kwargs: Extra arguments of the policy (``net_arch``, ``activation_fn``, ``initial_no_skip_prob``, ...)
+    :param verbose: 1 logs to stdout
+    :param seed: Seed of torch, numpy and the first env resets
+    :param device: Torch device
+    """
+
+    def __init__(
+        self,
+        policy: str | type[LazyMAPPOPolicy],
+        env_fn: Callable[[], Any],
+        n_envs: int = 8,
+        max_skip: int = 2,
+        target_skip_ratio: float = 0.0,
+        alpha_lr: float = 0.05,
+        alpha_update_interval: int = 100,
+        initial_alpha: float = 0.0,
+        cost_horizon: str = "myopic",
+        learning_rate: float = 5e-4,
+        n_steps: int = 128,
+        batch_size: int = 256,
+        n_epochs: int = 5,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        clip_range: float = 0.2,
+        ent_coef: float = 0.01,
+        skip_ent_coef: float = 0.0,
+        vf_coef: float = 0.5,
+        cost_vf_coef: float = 0.5,
+        max_grad_norm: float = 10.0,
+        normalize_value: bool = True,
+        normalize_advantage: bool = True,
+        use_agent_id: bool = False,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "cpu",
+    ) -> None:
+        self.max_skip = check_max_skip(max_skip)
+        self.gamma = check_gamma(gamma)
+        check_target_skip_ratio(target_skip_ratio, self.max_skip)
+        if cost_horizon not in COST_HORIZONS:
+            raise ValueError(f"cost_horizon must be one of {COST_HORIZONS}, got {cost_horizon!r}")
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
+            raise ValueError(f"n_steps must be an int >= 1 (primitive steps per env per rollout), got {n_steps!r}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 2:
+            raise ValueError(f"batch_size must be an int > 1, got {batch_size!r}")
+        if isinstance(policy, str):
+            if policy != "MlpPolicy":
+                raise ValueError(f"policy must be 'MlpPolicy' or a LazyMAPPOPolicy class, got {policy!r}")
+            policy_class: type[LazyMAPPOPolicy] = LazyMAPPOPolicy
+        elif isinstance(policy, type) and issubclass(policy, LazyMAPPOPolicy):
+            policy_class = policy
+        else:
+            raise TypeError(f"policy must be 'MlpPolicy' or a LazyMAPPOPolicy class, got {policy!r}")
+        self._init_kwargs = dict(
+            n_envs=n_envs,
+            max_skip=max_skip,
+            target_skip_ratio=target_skip_ratio,
+            alpha_lr=alpha_lr,
+            alpha_update_interval=alpha_update_interval,
+            initial_alpha=initial_alpha,
+            cost_horizon=cost_horizon,
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            batch_size=batch_size,
+            n_epochs=n_epochs,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            clip_range=clip_range,
+            ent_coef=ent_coef,
+            skip_ent_coef=skip_ent_coef,
+            vf_coef=vf_coef,
+            cost_vf_coef=cost_vf_coef,
+            max_grad_norm=max_grad_norm,
+            normalize_value=normalize_value,
+            normalize_advantage=normalize_advantage,
+            use_agent_id=use_agent_id,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+        )
+        self.policy_class = policy_class
+        self.n_envs = n_envs
+        self.cost_horizon = cost_horizon
+        self.learning_rate = learning_rate
+        self.n_steps = n_steps
+        self.batch_size = batch_size
+        self.n_epochs = n_epochs
+        self.gae_lambda = gae_lambda
+        self.clip_range = clip_range
+        self.ent_coef = ent_coef
+        self.skip_ent_coef = skip_ent_coef
+        self.vf_coef = vf_coef
+        self.cost_vf_coef = cost_vf_coef
+        self.max_grad_norm = max_grad_norm
+        self.normalize_value = normalize_value
+        self.normalize_advantage = normalize_advantage
+        self.verbose = verbose
+        self.seed = seed
+        self.device = th.device(device)
+        if seed is not None:
+            th.manual_seed(seed)
+            np.random.seed(seed)
+
+        self.env = ParallelEnvPool(env_fn, n_envs)
+        action_space = self.env.action_space
+        if not isinstance(action_space, (spaces.Discrete, spaces.MultiDiscrete, spaces.Box)):
+            raise ValueError(f"LazyMAPPO supports Discrete, MultiDiscrete and Box action spaces, got {action_space}")
+        self.policy = policy_class(
+            obs_dim=self.env.obs_dim,
+            state_dim=self.env.state_dim,
+            n_agents=self.env.n_agents,
+            action_space=action_space,
+            max_skip=self.max_skip,
+            use_agent_id=use_agent_id,
+            **(policy_kwargs or {}),
+        ).to(self.device)
+        self.optimizer = th.optim.Adam(self.policy.parameters(), lr=learning_rate, eps=1e-5)
+        self.lagrangian_callback = LagrangianCallback(
+            target_skip_ratio=float(target_skip_ratio),
+            alpha_lr=alpha_lr,
+            update_interval=alpha_update_interval,
+            initial_alpha=initial_alpha,
+        )
+        self.value_normalizer = RunningMeanStd(shape=())
+        self.rollout_buffer = MAPPODecisionBuffer(self.gamma, gae_lambda, self.device)
+        self.num_timesteps = 0
+        self._num_decisions = 0
+        self._n_gradient_steps = 0
+        self._n_updates = 0
+        self._pending: list[dict[str, PendingDecision]] = [{} for _ in range(n_envs)]
+        self._episode_start: list[dict[str, bool]] = [{} for _ in range(n_envs)]
+        self._env_time = np.zeros(n_envs, dtype=np.int64)
+        self._episode_returns = np.zeros(n_envs, dtype=np.float64)
+        self._episode_lengths = np.zeros(n_envs, dtype=np.int64)
+        self.ep_info_buffer: deque[dict[str, float]] = deque(maxlen=100)
+        self._needs_reset = True
+        self._logger: Logger | None = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def alpha(self) -> float:
+        """The current Lagrange multiplier."""
+        return self.lagrangian_callback.alpha
+
+    @property
+    def target_skip_ratio(self) -> float:
+        """eps."""
+        return self.lagrangian_callback.target_skip_ratio
+
+    @property
+    def num_decisions(self) -> int:
+        """Agent decisions (actor inference rows) made in training so far."""
+        return self._num_decisions
+
+    @property
+    def logger(self) -> Logger:
+        """SB3 logger (stdout when ``verbose >= 1``, nothing otherwise, unless set with :meth:`set_logger`)."""
+        if self._logger is None:
+            self._logger = configure(None, ["stdout"] if self.verbose >= 1 else [])
+        return self._logger
+
+    def set_logger(self, logger: Logger) -> None:
+        """
+        :param logger: An SB3 logger, e.g. ``stable_baselines3.common.logger.configure(folder, ["csv"])``
+        """
+        self._logger = logger
+
+    # ------------------------------------------------------------------ helpers
+    def _value_scale(self) -> tuple[float, float]:
+        return float(self.value_normalizer.mean), float(np.sqrt(self.value_normalizer.var + 1e-5))
+
+    def _real_values(self, normalised: th.Tensor) -> np.ndarray:
+        values = normalised.cpu().numpy().astype(np.float64)
+        if self.normalize_value:
+            mean, std = self._value_scale()
+            values = values * std + mean
+        return values
+
+    def _critic_values(self, critic_inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with th.no_grad():
+            values, cost_values = self.policy.values(th.as_tensor(critic_inputs, device=self.device))
+        return self._real_values(values), cost_values.cpu().numpy().astype(np.float64)
+
+    def _skipping_fraction(self, env_idx: int) -> float:
+        return len(self._pending[env_idx]) / self.env.n_agents
+
+    def _critic_row(self, env_idx: int, agent: str, state: np.ndarray, fraction: float) -> np.ndarray:
+        agent_idx = self.env.agent_index[agent]
+        return self.policy.critic_input(
+            self.env.last_obs[env_idx, agent_idx][None], state[None], np.array([fraction]), np.array([agent_idx])
+        )[0]
+
+    def _reset_env(self, env_idx: int, seed: int | None = None) -> None:
+        self.env.reset(env_idx, seed=seed)
+        self._pending[env_idx] = {}
+        self._episode_start[env_idx] = dict.fromkeys(self.env.alive[env_idx], True)
+        self._episode_returns[env_idx] = 0.0
+        self._episode_lengths[env_idx] = 0
+
+    def _reset_all(self) -> None:
+        for env_idx in range(self.n_envs):
+            self._reset_env(env_idx, seed=None if self.seed is None else self.seed + env_idx)
+        self._needs_reset = False
+
+    def _queued_action_unavailable(self, env_idx: int, agent: str, pending: PendingDecision) -> bool:
+        mask = self.env.last_masks[env_idx].get(agent)
+        if mask is None or not isinstance(self.env.action_space, spaces.Discrete):
+            return False
+        return not bool(mask[int(pending.env_action) - int(self.env.action_space.start)])
+
+    def _finish(self, env_idx: int, agent: str, done: bool, bootstrap: tuple[float, float] | None = None) -> None:
+        """Record an agent's pending decision in the buffer and clear its queue."""
+        pending = self._pending[env_idx].pop(agent)
+        reward = pending.reward
+        cost = 1.0 - (1.0 - self.target_skip_ratio) * pending.steps
+        if bootstrap is not None:
+            discount = self.gamma**pending.steps
+            reward += discount * bootstrap[0]
+            if self.cost_horizon == "discounted":
+                cost += discount * bootstrap[1]
+        self.rollout_buffer.add(
+            observation=pending.observation,
+            critic_input=pending.critic_input,
+            action=pending.action,
+            mask=pending.mask,
+            value=pending.value,
+            cost_value=pending.cost_value,
+            skip_log_prob=pending.skip_log_prob,
+            action_log_prob=pending.action_log_prob,
+            reward=reward,
+            cost=cost,
+            primitive_steps=pending.steps,
+            done=done,
+            episode_start=pending.episode_start,
+            env_index=env_idx,
+            agent_index=self.env.agent_index[agent],
+            start_time=pending.start_time,
+        )
+        self.lagrangian_callback.record([pending.steps])
+
+    def _decide(self) -> None:
+        """One batched actor forward over every live agent whose queue is empty, in every env."""
+        deciders: list[tuple[int, str]] = []
+        for env_idx in range(self.n_envs):
+            for agent in self.env.possible_agents:
+                if agent in self.env.alive[env_idx] and agent not in self._pending[env_idx]:
+                    deciders.append((env_idx, agent))
+        if not deciders:
+            return
+        env_indices = np.array([e for e, _ in deciders])
+        agent_indices = np.array([self.env.agent_index[a] for _, a in deciders])
+        observations = self.env.last_obs[env_indices, agent_indices]
+        states = np.stack([self.env.global_state(e) for e in range(self.n_envs)])[env_indices]
+        fractions = np.array([self._skipping_fraction(e) for e in range(self.n_envs)])[env_indices]
+        critic_inputs = self.policy.critic_input(observations, states, fractions, agent_indices)
+        masks_list = [self.env.last_masks[e].get(a) for e, a in deciders]
+        use_masks = any(m is not None for m in masks_list) and isinstance(self.env.action_space, spaces.Discrete)
+        masks = None
+        if use_masks:
+            n_actions = int(self.env.action_space.n)  # type: ignore[attr-defined]
+            masks = np.stack([m if m is not None else np.ones(n_actions, dtype=bool) for m in masks_list])
+        with th.no_grad():
+            obs_tensor = th.as_tensor(observations, device=self.device)
+            mask_tensor = None if masks is None else th.as_tensor(masks, device=self.device)
+            actions, skip_log_probs, action_log_probs = self.policy.act(obs_tensor, mask_tensor)
+        values, cost_values = self._critic_values(critic_inputs)
+        actions_np = actions.cpu().numpy()
+        skip_np = skip_log_probs.cpu().numpy()
+        action_np = action_log_probs.cpu().numpy()
+        for row, (env_idx, agent) in enumerate(deciders):
+            flat = actions_np[row]
+            env_action = decode_inner_action(flat[1:], self.env.action_space)
+            if isinstance(self.env.action_space, spaces.Box):
+                env_action = np.clip(env_action, self.env.action_space.low, self.env.action_space.high)
+            self._pending[env_idx][agent] = PendingDecision(
+                observation=observations[row].copy(),
+                critic_input=critic_inputs[row],
+                action=flat.copy(),
+                env_action=env_action,
+                mask=None if masks is None else masks[row],
+                value=float(values[row]),
+                cost_value=float(cost_values[row]),
+                skip_log_prob=float(skip_np[row]),
+                action_log_prob=float(action_np[row]),
+                planned_steps=round(float(flat[0])) + 1,
+                episode_start=self._episode_start[env_idx].get(agent, False),
+                start_time=int(self._env_time[env_idx]),
+            )
+            self._episode_start[env_idx][agent] = False
+        self._num_decisions += len(deciders)
+
+    def _step_env(self, env_idx: int) -> None:
+        """One primitive step of one env: every live agent takes the first action of its queue."""
+        alive = [a for a in self.env.possible_agents if a in self.env.alive[env_idx]]
+        actions = {agent: self._pending[env_idx][agent].env_action for agent in alive}
+        _, rewards, terminations, truncations, _ = self.env.step(env_idx, actions)
+        self._env_time[env_idx] += 1
+        self._episode_lengths[env_idx] += 1
+        still_present = set(self.env.envs[env_idx].agents)
+        truncated: list[str] = []
+        finished: list[str] = []
+        for agent in alive:
+            pending = self._pending[env_idx][agent]
+            reward = float(rewards.get(agent, 0.0))
+            pending.reward += self.gamma**pending.steps * reward
+            pending.steps += 1
+            self._episode_returns[env_idx] += reward
+            if terminations.get(agent, False) or (agent not in still_present and not truncations.get(agent, False)):
+                self._finish(env_idx, agent, done=True)
+                finished.append(agent)
+            elif truncations.get(agent, False):
+                truncated.append(agent)
+            elif pending.steps >= pending.planned_steps:
+                self._finish(env_idx, agent, done=False)
+        if truncated:
+            # Bootstrap with V of the state the truncated agents stand in: gamma^n V(s_end)
+            state = self.env.global_state(env_idx)
+            fraction = (len(self._pending[env_idx]) - len(truncated)) / self.env.n_agents
+            rows = np.stack([self._critic_row(env_idx, agent, state, fraction) for agent in truncated])
+            values, cost_values = self._critic_values(rows)
+            for row, agent in enumerate(truncated):
+                self._finish(env_idx, agent, done=True, bootstrap=(float(values[row]), float(cost_values[row])))
+                finished.append(agent)
+        for agent in finished:
+            self.env.mark_dead(env_idx, agent)
+        if not self.env.alive[env_idx]:
+            self.ep_info_buffer.append({"r": float(self._episode_returns[env_idx]), "l": int(self._episode_lengths[env_idx])})
+            self._reset_env(env_idx)
+
+    def _flush(self) -> None:
+        """End of rollout: cut the pending decisions short and give every live agent's stream its last values."""
+        for env_idx in range(self.n_envs):
+            for agent in list(self._pending[env_idx]):
+                self._finish(env_idx, agent, done=False)
+        rows, keys = [], []
+        for env_idx in range(self.n_envs):
+            state = self.env.global_state(env_idx)
+            for agent in self.env.possible_agents:
+                if agent in self.env.alive[env_idx]:
+                    rows.append(self._critic_row(env_idx, agent, state, 0.0))
+                    keys.append((env_idx, self.env.agent_index[agent]))
+        if rows:
+            values, cost_values = self._critic_values(np.stack(rows))
+            for (env_idx, agent_idx), value, cost_value in zip(keys, values, cost_values, strict=True):
+                self.rollout_buffer.set_last_values(env_idx, agent_idx, float(value), float(cost_value))
+
+    def collect_rollouts(self) -> None:
+        """Run ``n_steps`` primitive steps in each env and fill the rollout buffer with the finished decisions."""
+        if self._needs_reset:
+            self._reset_all()
+        self.rollout_buffer.reset()
+        self.lagrangian_callback.maybe_update(self._n_gradient_steps)
+        for _ in range(self.n_steps):
+            for env_idx in range(self.n_envs):
+                for agent in list(self._pending[env_idx]):
+                    if self._queued_action_unavailable(env_idx, agent, self._pending[env_idx][agent]):
+                        self._finish(env_idx, agent, done=False)
+            self._decide()
+            for env_idx in range(self.n_envs):
+                self._step_env(env_idx)
+            self.num_timesteps += self.n_envs
+        self._flush()
+        self.rollout_buffer.compute_returns_and_advantage(myopic_cost=self.cost_horizon == "myopic")
+
+    # ------------------------------------------------------------------ training
+    def train(self) -> None:
+        """PPO epochs over the decisions of the rollout buffer (factored clipped loss as in LazyPPO)."""
+        buffer = self.rollout_buffer
+        if self.normalize_value:
+            self.value_normalizer.update(buffer.data["returns"].astype(np.float64))
+        value_scale = self._value_scale() if self.normalize_value else None
+        alpha = self.alpha
+        self.policy.train()
+        pg_losses, value_losses, cost_value_losses, entropies, skip_entropies, clip_fractions = [], [], [], [], [], []
+        for _ in range(self.n_epochs):
+            for batch in buffer.get(self.batch_size, value_scale):
+                skip_log_prob, action_log_prob, skip_entropy, action_entropy = self.policy.evaluate_actions(
+                    batch.observations, batch.actions, batch.masks
+                )
+                values, cost_values = self.policy.values(batch.critic_inputs)
+                reward_advantages = batch.advantages
+                lagrangian_advantages = (reward_advantages - alpha * batch.cost_advantages) / (1.0 + alpha)
+                policy_loss = th.zeros((), device=self.device)
+                for log_ratio, advantages in (
+                    (skip_log_prob - batch.old_skip_log_prob, lagrangian_advantages),
+                    (action_log_prob - batch.old_action_log_prob, reward_advantages),
+                ):
+                    if self.normalize_advantage and len(advantages) > 1:
+                        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                    ratio = th.exp(log_ratio)
+                    clipped = th.clamp(ratio, 1 - self.clip_range, 1 + self.clip_range)
+                    policy_loss = policy_loss - th.min(advantages * ratio, advantages * clipped).mean()
+                    clip_fractions.append(th.mean((th.abs(ratio - 1) > self.clip_range).float()).item())
+                value_loss = F.mse_loss(values, batch.returns)
+                cost_value_loss = F.mse_loss(cost_values, batch.cost_returns)
+                entropy_loss = -action_entropy.mean()
+                skip_entropy_loss = -skip_entropy.mean()
+                loss = (
+                    policy_loss
+                    + self.ent_coef * entropy_loss
+                    + self.skip_ent_coef * skip_entropy_loss
+                    + self.vf_coef * value_loss
+                    + self.cost_vf_coef * cost_value_loss
+                )
+                self.optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                self.optimizer.step()
+                self._n_gradient_steps += 1
+                pg_losses.append(policy_loss.item())
+                value_losses.append(value_loss.item())
+                cost_value_losses.append(cost_value_loss.item())
+                entropies.append(-entropy_loss.item())
+                skip_entropies.append(-skip_entropy_loss.item())
+            self._n_updates += 1
+        self.policy.eval()
+        data = buffer.data
+        self.logger.record("train/policy_gradient_loss", safe_mean(pg_losses))
+        self.logger.record("train/value_loss", safe_mean(value_losses))
+        self.logger.record("train/entropy", safe_mean(entropies))
+        self.logger.record("train/skip_entropy", safe_mean(skip_entropies))
+        self.logger.record("train/clip_fraction", safe_mean(clip_fractions))
+        self.logger.record("train/explained_variance", float(explained_variance(data["values"], data["returns"])))
+        self.logger.record("train/n_updates", self._n_updates)
+        self.logger.record("lazyact/skip_ratio", skip_ratio(data["primitive_steps"]))
+        self.logger.record("lazyact/alpha", self.alpha)
+        self.logger.record("lazyact/decisions", self._num_decisions)
+        self.logger.record("lazyact/gradient_steps", self._n_gradient_steps)
+        self.logger.record("lazyact/cost_value_loss", safe_mean(cost_value_losses))
+
+    def learn(
+        self: SelfLazyMAPPO, total_timesteps: int, log_interval: int = 1, reset_num_timesteps: bool = True
+    ) -> SelfLazyMAPPO:
+        """
+        Train for ``total_timesteps`` primitive steps of the vectorised env (rounded up to whole rollouts).
+
+        :param total_timesteps: Primitive steps (summed over the env copies)
+        :param log_interval: Dump the logger every ``log_interval`` rollouts
+        :param reset_num_timesteps: Restart the step and decision counters (alpha and the optimiser carry on)
+        :return: self
+        """
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+            self._num_decisions = 0
+            self._needs_reset = True
+        target = self.num_timesteps + total_timesteps if not reset_num_timesteps else total_timesteps
+        start_time, start_steps = time.time(), self.num_timesteps
+        iteration = 0
+        while self.num_timesteps < target:
+            self.collect_rollouts()
+            self.train()
+            iteration += 1
+            if log_interval and iteration % log_interval == 0:
+                elapsed = max(time.time() - start_time, 1e-8)
+                self.logger.record("time/iterations", iteration)
+                self.logger.record("time/fps", int((self.num_timesteps - start_steps) / elapsed))
+                self.logger.record("time/total_timesteps", self.num_timesteps)
+                if self.ep_info_buffer:
+                    self.logger.record("rollout/ep_rew_mean", safe_mean([info["r"] for info in self.ep_info_buffer]))
+                    self.logger.record("rollout/ep_len_mean", safe_mean([info["l"] for info in self.ep_info_buffer]))
+                self.logger.dump(step=self.num_timesteps)
+        return self
+
+    # ------------------------------------------------------------------ acting, saving and loading
+    def predict(self, observations: dict[str, Any], deterministic: bool = True) -> dict[str, tuple[int, Any]]:
+        """
+        One decision per agent (no queue: the caller repeats each action k more times).
+
+        :param observations: Observation per agent
+        :param deterministic: Modes instead of samples
+        :return: ``(k, action)`` per agent
+        """
+        agents = list(observations)
+        obs = np.stack([self.env.actor_obs(observations[agent]) for agent in agents])
+        masks_list = [self.env.action_mask(observations[agent], None) for agent in agents]
+        masks = None
+        if any(m is not None for m in masks_list) and isinstance(self.env.action_space, spaces.Discrete):
+            n_actions = int(self.env.action_space.n)
+            masks = th.as_tensor(np.stack([m if m is not None else np.ones(n_actions, dtype=bool) for m in masks_list]))
+        with th.no_grad():
+            actions, _, _ = self.policy.act(th.as_tensor(obs, device=self.device), masks, deterministic=deterministic)
+        actions_np = actions.cpu().numpy()
+        return {
+            agent: (round(float(flat[0])), decode_inner_action(flat[1:], self.env.action_space))
+            for agent, flat in zip(agents, actions_np, strict=True)
+        }
+
+    def save(self, path: str) -> None:
+        """
+        Save the constructor arguments, the policy and optimiser weights, alpha and the multiplier's state,
+        the value normaliser and the counters (``torch.save`` of a dict).
+
+        :param path: File path
+        """
+        th.save(
+            {
+                "policy_class": self.policy_class,
+                "init_kwargs": self._init_kwargs,
+                "policy": self.policy.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "lagrangian": self.lagrangian_callback.__getstate__(),
+                "value_normalizer": (self.value_normalizer.mean, self.value_normalizer.var, self.value_normalizer.count),
+                "num_timesteps": self.num_timesteps,
+                "num_decisions": self._num_decisions,
+                "n_gradient_steps": self._n_gradient_steps,
+                "n_updates": self._n_updates,
+            },
+            path,
+        )
+
+    @classmethod
+    def load(
+        cls: type[SelfLazyMAPPO], path: str, env_fn: Callable[[], Any], device: th.device | str = "cpu", **kwargs: Any
+    ) -> SelfLazyMAPPO:
+        """
+        Load a model saved with :meth:`save`.
+
+        :param path: File path
+        :param env_fn: Returns a new ParallelEnv (the same kind as in training)
+        :param device: Torch device
+        :param kwargs: Constructor arguments to override (e.g. ``n_envs``)
+        :return: The model
+        """
+        data = th.load(path, map_location=device, weights_only=False)
+        init_kwargs = dict(data["init_kwargs"])
+        init_kwargs.update(kwargs)
+        model = cls(data["policy_class"], env_fn, device=device, **init_kwargs)
+        model.policy.load_state_dict(data["policy"])
+        model.optimizer.load_state_dict(data["optimizer"])
+        model.lagrangian_callback.__setstate__(data["lagrangian"])
+        mean, var, count = data["value_normalizer"]
+        model.value_normalizer.mean, model.value_normalizer.var, model.value_normalizer.count = mean, var, count
+        model.num_timesteps = data["num_timesteps"]
+        model._num_decisions = data["num_decisions"]
+        model._n_gradient_steps = data["n_gradient_steps"]
+        model._n_updates = data["n_updates"]
+        return model

@@ -1,0 +1,349 @@
+import functools
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.test import parallel_api_test
+from pettingzoo.utils.conversions import parallel_to_aec
+from stable_baselines3.common.logger import configure
+
+from sb3_lazyact import LazyMAPPO
+from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
+
+GAMMA = 0.9
+
+
+class TargetMatchEnv(ParallelEnv):
+    """
+    Three agents observe a one-hot target that changes every 3 steps; an agent earns ``1 + 0.1 * t`` plus its
+    index / 10 for picking the target (``0.1 * t`` otherwise). ``die_agent`` terminates at ``die_step``; every
+    agent is truncated at ``max_steps``. Rewards and actions are logged for the tests.
+    """
+
+    metadata = {"name": "target_match_v0"}
+
+    def __init__(
+        self,
+        max_steps: int = 10,
+        die_agent: str | None = "agent_2",
+        die_step: int = 4,
+        with_state: bool = False,
+        hetero: bool = False,
+        with_mask: bool = False,
+    ) -> None:
+        self.possible_agents = ["agent_0", "agent_1", "agent_2"]
+        self.agents: list[str] = []
+        self.max_steps = max_steps
+        self.die_agent = die_agent
+        self.die_step = die_step
+        self.with_state = with_state
+        self.hetero = hetero
+        self.with_mask = with_mask
+        self.t = 0
+        self.reward_log: list[dict[str, float]] = []
+        self.action_log: list[dict[str, int]] = []
+
+    @functools.cache  # noqa: B019
+    def observation_space(self, agent: str) -> spaces.Space:
+        return spaces.Box(0.0, 1.0, shape=(3,), dtype=np.float32)
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Space:
+        if self.hetero and agent == "agent_1":
+            return spaces.Discrete(4)
+        return spaces.Discrete(3)
+
+    def target(self) -> int:
+        return (self.t // 3) % 3
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        one_hot = np.eye(3, dtype=np.float32)[self.target()]
+        return {agent: one_hot.copy() for agent in self.agents}
+
+    def _infos(self) -> dict[str, dict]:
+        if not self.with_mask:
+            return {agent: {} for agent in self.agents}
+        # action 1 is unavailable at odd steps
+        mask = np.array([1, self.t % 2 == 0, 1], dtype=np.int8)
+        return {agent: {"action_mask": mask.copy()} for agent in self.agents}
+
+    def state(self) -> np.ndarray:
+        if not self.with_state:
+            raise NotImplementedError
+        return np.array([self.t / 10.0, float(self.target())], dtype=np.float32)
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self.agents = list(self.possible_agents)
+        self.t = 0
+        self.reward_log = []
+        self.action_log = []
+        return self._obs(), self._infos()
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        target = self.target()
+        rewards = {
+            agent: 0.1 * self.t + (1.0 + int(agent[-1]) / 10.0) * (int(actions[agent]) == target) for agent in self.agents
+        }
+        self.reward_log.append(dict(rewards))
+        self.action_log.append({agent: int(action) for agent, action in actions.items()})
+        self.t += 1
+        terminations = {agent: agent == self.die_agent and self.t == self.die_step for agent in self.agents}
+        truncations = {agent: self.t >= self.max_steps and not terminations[agent] for agent in self.agents}
+        observations = self._obs()
+        infos = self._infos()
+        self.agents = [a for a in self.agents if not (terminations[a] or truncations[a])]
+        return observations, rewards, terminations, truncations, infos
+
+
+def force_skip(model: LazyMAPPO, skip: int) -> None:
+    """Make the skip head choose ``skip`` with probability ~1."""
+    with th.no_grad():
+        model.policy.skip_net.weight.zero_()
+        model.policy.skip_net.bias.fill_(-30.0)
+        model.policy.skip_net.bias[skip] = 30.0
+
+
+def make_model(env_kwargs: dict | None = None, **kwargs) -> LazyMAPPO:
+    params = dict(n_envs=1, max_skip=2, n_steps=10, batch_size=8, n_epochs=1, gamma=GAMMA, seed=0)
+    params.update(kwargs)
+    return LazyMAPPO("MlpPolicy", lambda: TargetMatchEnv(**(env_kwargs or {})), **params)
+
+
+def test_test_env_passes_the_parallel_api_test():
+    parallel_api_test(TargetMatchEnv(), num_cycles=30)
+    parallel_api_test(TargetMatchEnv(with_state=True, with_mask=True), num_cycles=30)
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match=r"agent_1.*Discrete\(4\).*pad_action_space_v0"):
+        LazyMAPPO("MlpPolicy", lambda: TargetMatchEnv(hetero=True), n_envs=1)
+    with pytest.raises(TypeError, match="aec_to_parallel"):
+        LazyMAPPO("MlpPolicy", lambda: parallel_to_aec(TargetMatchEnv()), n_envs=1)
+    with pytest.raises(TypeError, match="ParallelEnv"):
+        LazyMAPPO("MlpPolicy", lambda: "not an env", n_envs=1)
+    with pytest.raises(ValueError, match="target_skip_ratio"):
+        make_model(target_skip_ratio=0.9)
+
+
+class AppearingAgentEnv(TargetMatchEnv):
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        observations, infos = super().reset(seed, options)
+        self.agents = ["agent_0", "agent_1"]
+        return {a: observations[a] for a in self.agents}, {a: infos[a] for a in self.agents}
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        actions = {**actions, "agent_2": 0}
+        self.agents = list(self.possible_agents)
+        return super().step(actions)
+
+
+def test_agents_appearing_mid_episode_raise():
+    model = LazyMAPPO("MlpPolicy", AppearingAgentEnv, n_envs=1, n_steps=4, max_skip=0)
+    with pytest.raises(RuntimeError, match="appeared mid-episode"):
+        model.collect_rollouts()
+
+
+def test_queue_semantics_count_actor_rows():
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_steps=7)
+    force_skip(model, 2)
+    rows: list[int] = []
+    model.policy.actor.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    model.collect_rollouts()
+    # the actor runs at steps 0, 3 and 6 on all three agents, never on the two skipped steps in between
+    assert rows == [3, 3, 3]
+    assert model.num_decisions == 9
+    data = model.rollout_buffer.data
+    # steps 0 and 3 give full decisions of 3 steps; the one at step 6 is cut short by the end of the rollout
+    assert (
+        sorted(zip(data["start_times"].tolist(), data["primitive_steps"].tolist(), strict=True))
+        == [(0, 3)] * 3 + [(3, 3)] * 3 + [(6, 1)] * 3
+    )
+    # the env saw the same action on the three steps of each decision
+    env = model.env.envs[0]
+    for agent in env.possible_agents:
+        assert env.action_log[0][agent] == env.action_log[1][agent] == env.action_log[2][agent]
+    # skip-ratio cost of each decision: 1 - (1 - eps) * n
+    np.testing.assert_allclose(data["costs"], 1.0 - data["primitive_steps"])
+
+
+def test_max_skip_zero_is_mappo_deciding_every_step():
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), max_skip=0, n_steps=5)
+    rows: list[int] = []
+    model.policy.actor.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    model.collect_rollouts()
+    assert rows == [3] * 5
+    assert (model.rollout_buffer.data["primitive_steps"] == 1).all()
+
+
+def test_per_agent_discounted_rewards_and_dead_agent_masking():
+    model = make_model(n_steps=10)
+    force_skip(model, 2)
+    model.collect_rollouts()
+    data = model.rollout_buffer.data
+    env = model.env.envs[0]
+    # the episode is 10 steps long and the rollout 10 steps: the env is reset at its end; the log is of the
+    # next episode, so recompute rewards from the recorded decisions' actions instead
+    for row in range(len(data["rewards"])):
+        agent = f"agent_{data['agent_indices'][row]}"
+        start, n = int(data["start_times"][row]), int(data["primitive_steps"][row])
+        action = int(data["actions"][row][1])
+        expected = 0.0
+        for i in range(n):
+            t = start + i
+            target = (t // 3) % 3
+            expected += GAMMA**i * (0.1 * t + (1.0 + int(agent[-1]) / 10.0) * (action == target))
+        if data["dones"][row] and agent != "agent_2":
+            continue  # truncated at step 10: a bootstrap was added (checked in its own test)
+        assert data["rewards"][row] == pytest.approx(expected, rel=1e-5), (agent, start, n)
+        assert data["discounts"][row] == pytest.approx(GAMMA**n)
+    # agent_2 dies at step 4 (decisions at 0 and 3; the second is cut to 1 step and ends its episode)
+    dead = data["agent_indices"] == 2
+    assert data["start_times"][dead].tolist() == [0, 3]
+    assert data["primitive_steps"][dead].tolist() == [3, 1]
+    assert data["dones"][dead].tolist() == [False, True]
+    # the others go on deciding at 6 and 9 (cut to 1 step by truncation at 10)
+    for agent_idx in (0, 1):
+        stream = data["agent_indices"] == agent_idx
+        assert data["start_times"][stream].tolist() == [0, 3, 6, 9]
+        assert data["dones"][stream].tolist() == [False, False, False, True]
+    assert len(env.reward_log) == 0  # reset after everyone was done
+    # the dead agent's slot of the fallback global state is zero after its death: critic inputs at step 6
+    # hold [obs (3), state = 3 agents x obs (9), fraction, ...]
+    at_six = data["start_times"] == 6
+    states = data["critic_inputs"][at_six][:, 3:12]
+    assert (states[:, 6:9] == 0).all() and (states[:, :6] != 0).any()
+    # the dead agent is out of the losses: no advantage rows after its last decision
+    assert dead.sum() == 2
+
+
+def test_critic_input_layout():
+    policy = LazyMAPPOPolicy(
+        obs_dim=3, state_dim=2, n_agents=3, action_space=spaces.Discrete(3), max_skip=2, use_agent_id=True
+    )
+    rows = policy.critic_input(
+        np.array([[1, 2, 3], [4, 5, 6]], dtype=np.float32),
+        np.array([[7, 8], [9, 10]], dtype=np.float32),
+        np.array([0.5, 0.0]),
+        np.array([2, 0]),
+    )
+    np.testing.assert_allclose(rows, [[1, 2, 3, 7, 8, 0.5, 0, 0, 1], [4, 5, 6, 9, 10, 0.0, 1, 0, 0]])
+    assert policy.critic_dim == 9
+    # in training, with env.state(): [own obs, env.state(), fraction of agents whose queue is non-empty]
+    model = make_model(env_kwargs=dict(with_state=True, die_agent=None, max_steps=100), n_steps=3, max_skip=2)
+    force_skip(model, 1)
+    model._reset_all()
+    # make agent_1 decide a step later than the others: it is alone deciding at step 1
+    model._decide()
+    model._pending[0]["agent_1"].planned_steps = 1
+    model._step_env(0)
+    model._decide()
+    pending = model._pending[0]["agent_1"]
+    np.testing.assert_allclose(pending.critic_input, [1, 0, 0, 0.1, 0.0, 2 / 3])
+
+
+def test_truncation_is_bootstrapped_with_the_discounted_value():
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=4), n_steps=4, normalize_value=False)
+    force_skip(model, 2)
+    with th.no_grad():
+        model.policy.value_net.weight.zero_()
+        model.policy.value_net.bias.fill_(5.0)
+    model.collect_rollouts()
+    data = model.rollout_buffer.data
+    # decisions at 0 (3 steps) and 3 (1 step, truncated at step 4: reward + gamma * V(s_4))
+    last = data["start_times"] == 3
+    assert data["dones"][last].all()
+    for row in np.flatnonzero(last):
+        agent = int(data["agent_indices"][row])
+        action = int(data["actions"][row][1])
+        reward = 0.3 + (1.0 + agent / 10.0) * (action == 1)
+        assert data["rewards"][row] == pytest.approx(reward + GAMMA * 5.0, rel=1e-5)
+        # ... and GAE does not look past it: the advantage is the bootstrapped reward minus V
+        assert data["advantages"][row] == pytest.approx(reward + GAMMA * 5.0 - 5.0, rel=1e-5)
+    # a termination (agent_2 dying) is not bootstrapped
+    model = make_model(env_kwargs=dict(die_step=1), n_steps=1, normalize_value=False)
+    with th.no_grad():
+        model.policy.value_net.weight.zero_()
+        model.policy.value_net.bias.fill_(5.0)
+    model.collect_rollouts()
+    data = model.rollout_buffer.data
+    dead = np.flatnonzero(data["agent_indices"] == 2)[0]
+    action = int(data["actions"][dead][1])
+    assert data["rewards"][dead] == pytest.approx(1.2 * (action == 0))
+    assert data["advantages"][dead] == pytest.approx(1.2 * (action == 0) - 5.0)
+
+
+def test_unavailable_queued_action_forces_a_new_decision():
+    model = make_model(env_kwargs=dict(with_mask=True, die_agent=None, max_steps=100), n_steps=6)
+    force_skip(model, 2)
+    # make every agent pick action 1 whenever it is allowed
+    with th.no_grad():
+        model.policy.action_net.weight.zero_()
+        model.policy.action_net.bias.copy_(th.tensor([0.0, 30.0, 0.0]))
+    rows: list[int] = []
+    model.policy.actor.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    model.collect_rollouts()
+    # step 0: decide, pick 1 (allowed); step 1: 1 is masked -> decide afresh (never picks the masked 1)
+    assert rows[:2] == [3, 3]
+    env = model.env.envs[0]
+    for t, actions in enumerate(env.action_log):
+        if t % 2 == 1:
+            assert 1 not in actions.values()
+    data = model.rollout_buffer.data
+    first = data["start_times"] == 0
+    assert (data["primitive_steps"][first] == 1).all()
+    assert "masks" in data
+
+
+def test_alpha_moves_and_is_saved(tmp_path):
+    model = make_model(
+        env_kwargs=dict(die_agent=None, max_steps=100),
+        max_skip=2,
+        target_skip_ratio=0.6,
+        alpha_lr=1.0,
+        alpha_update_interval=1,
+    )
+    force_skip(model, 0)
+    model.learn(20)
+    assert model.alpha > 0.0
+    assert model.lagrangian_callback.n_adjustments >= 1
+    path = tmp_path / "mappo.pt"
+    model.save(str(path))
+    loaded = LazyMAPPO.load(str(path), lambda: TargetMatchEnv(die_agent=None, max_steps=100))
+    assert loaded.alpha == model.alpha
+    assert loaded.num_timesteps == model.num_timesteps
+    assert loaded._n_gradient_steps == model._n_gradient_steps
+    assert loaded.lagrangian_callback.n_adjustments == model.lagrangian_callback.n_adjustments
+    for a, b in zip(loaded.policy.parameters(), model.policy.parameters(), strict=True):
+        assert th.equal(a, b)
+    assert loaded.optimizer.state_dict()["state"].keys() == model.optimizer.state_dict()["state"].keys()
+    assert float(loaded.value_normalizer.mean) == float(model.value_normalizer.mean)
+    obs = {agent: np.eye(3, dtype=np.float32)[0] for agent in ["agent_0", "agent_1"]}
+    assert loaded.predict(obs) == model.predict(obs)
+
+
+def test_simple_spread_smoke(tmp_path):
+    from mpe2 import simple_spread_v3
+
+    model = LazyMAPPO(
+        "MlpPolicy",
+        lambda: simple_spread_v3.parallel_env(N=3, max_cycles=25, continuous_actions=False),
+        n_envs=2,
+        max_skip=2,
+        target_skip_ratio=0.4,
+        n_steps=50,
+        batch_size=64,
+        n_epochs=2,
+        alpha_update_interval=2,
+        seed=0,
+    )
+    assert model.env.has_state and model.env.state_dim == 54
+    assert model.policy.critic_dim == 18 + 54 + 1
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(300)
+    assert model.num_timesteps == 300
+    log = (tmp_path / "progress.csv").read_text()
+    for key in ("lazyact/skip_ratio", "lazyact/alpha", "lazyact/decisions", "rollout/ep_rew_mean"):
+        assert key in log
+    assert 0 < model.num_decisions < 300 * 3
