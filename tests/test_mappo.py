@@ -1,4 +1,5 @@
 import functools
+from typing import Any
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from stable_baselines3.common.logger import configure
 
 from sb3_lazyact import LazyMAPPO
+from sb3_lazyact.mappo import evaluate_lazy_mappo
 from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
 
 GAMMA = 0.9
@@ -32,6 +34,7 @@ class TargetMatchEnv(ParallelEnv):
         with_state: bool = False,
         hetero: bool = False,
         with_mask: bool = False,
+        mask_in_obs: bool = False,
     ) -> None:
         self.possible_agents = ["agent_0", "agent_1", "agent_2"]
         self.agents: list[str] = []
@@ -40,14 +43,18 @@ class TargetMatchEnv(ParallelEnv):
         self.die_step = die_step
         self.with_state = with_state
         self.hetero = hetero
-        self.with_mask = with_mask
+        self.with_mask = with_mask or mask_in_obs
+        self.mask_in_obs = mask_in_obs
         self.t = 0
         self.reward_log: list[dict[str, float]] = []
         self.action_log: list[dict[str, int]] = []
 
     @functools.cache  # noqa: B019
     def observation_space(self, agent: str) -> spaces.Space:
-        return spaces.Box(0.0, 1.0, shape=(3,), dtype=np.float32)
+        box = spaces.Box(0.0, 1.0, shape=(3,), dtype=np.float32)
+        if self.mask_in_obs:
+            return spaces.Dict({"observation": box, "action_mask": spaces.Box(0, 1, shape=(3,), dtype=np.int8)})
+        return box
 
     @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
@@ -58,16 +65,20 @@ class TargetMatchEnv(ParallelEnv):
     def target(self) -> int:
         return (self.t // 3) % 3
 
-    def _obs(self) -> dict[str, np.ndarray]:
+    def _mask(self) -> np.ndarray:
+        # action 1 is unavailable at odd steps
+        return np.array([1, self.t % 2 == 0, 1], dtype=np.int8)
+
+    def _obs(self) -> dict[str, Any]:
         one_hot = np.eye(3, dtype=np.float32)[self.target()]
+        if self.mask_in_obs:
+            return {agent: {"observation": one_hot.copy(), "action_mask": self._mask()} for agent in self.agents}
         return {agent: one_hot.copy() for agent in self.agents}
 
     def _infos(self) -> dict[str, dict]:
-        if not self.with_mask:
+        if not self.with_mask or self.mask_in_obs:
             return {agent: {} for agent in self.agents}
-        # action 1 is unavailable at odd steps
-        mask = np.array([1, self.t % 2 == 0, 1], dtype=np.int8)
-        return {agent: {"action_mask": mask.copy()} for agent in self.agents}
+        return {agent: {"action_mask": self._mask()} for agent in self.agents}
 
     def state(self) -> np.ndarray:
         if not self.with_state:
@@ -114,6 +125,7 @@ def make_model(env_kwargs: dict | None = None, **kwargs) -> LazyMAPPO:
 def test_test_env_passes_the_parallel_api_test():
     parallel_api_test(TargetMatchEnv(), num_cycles=30)
     parallel_api_test(TargetMatchEnv(with_state=True, with_mask=True), num_cycles=30)
+    parallel_api_test(TargetMatchEnv(mask_in_obs=True), num_cycles=30)
 
 
 def test_bad_inputs():
@@ -274,8 +286,9 @@ def test_truncation_is_bootstrapped_with_the_discounted_value():
     assert data["advantages"][dead] == pytest.approx(1.2 * (action == 0) - 5.0)
 
 
-def test_unavailable_queued_action_forces_a_new_decision():
-    model = make_model(env_kwargs=dict(with_mask=True, die_agent=None, max_steps=100), n_steps=6)
+@pytest.mark.parametrize("mask_kwargs", [dict(with_mask=True), dict(mask_in_obs=True)])
+def test_unavailable_queued_action_forces_a_new_decision(mask_kwargs):
+    model = make_model(env_kwargs=dict(**mask_kwargs, die_agent=None, max_steps=100), n_steps=6)
     force_skip(model, 2)
     # make every agent pick action 1 whenever it is allowed
     with th.no_grad():
@@ -347,3 +360,67 @@ def test_simple_spread_smoke(tmp_path):
     for key in ("lazyact/skip_ratio", "lazyact/alpha", "lazyact/decisions", "rollout/ep_rew_mean"):
         assert key in log
     assert 0 < model.num_decisions < 300 * 3
+
+
+def test_one_batched_actor_forward_over_all_envs():
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_envs=2, n_steps=7)
+    force_skip(model, 2)
+    rows: list[int] = []
+    model.policy.actor.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    model.collect_rollouts()
+    assert rows == [6, 6, 6]
+    assert model.num_timesteps == 14
+
+
+def test_value_normalisation_stores_real_values_and_trains_on_normalised_targets():
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_steps=10, max_skip=0)
+    model.learn(10)
+    mean, std = model._value_scale()
+    assert mean != 0.0
+    # the buffer's values are V = mean + std * v_normalised (with the statistics of the rollout's time)
+    model.rollout_buffer.reset()
+    model.collect_rollouts()
+    data = model.rollout_buffer.data
+    with th.no_grad():
+        normalised, _ = model.policy.values(th.as_tensor(data["critic_inputs"]))
+    np.testing.assert_allclose(data["values"], normalised.numpy() * std + mean, rtol=1e-4, atol=1e-4)
+    batch = next(model.rollout_buffer.get(10_000, (mean, std)))
+    # (mini-batches are shuffled)
+    np.testing.assert_allclose(np.sort(batch.returns.numpy()), np.sort((data["returns"] - mean) / std), rtol=1e-4, atol=1e-4)
+
+
+def test_evaluation_runs_queues_without_the_critic():
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=9))
+    force_skip(model, 2)
+    critic_rows: list[int] = []
+    model.policy.critic.register_forward_hook(lambda module, inputs, output: critic_rows.append(inputs[0].shape[0]))
+    result = evaluate_lazy_mappo(model, lambda: TargetMatchEnv(die_agent=None, max_steps=9), n_eval_episodes=2)
+    assert critic_rows == []
+    assert result["episode_lengths"] == [9, 9]
+    assert result["inferences"] == 2 * 3 * 3 and result["forward_calls"] == 2 * 3
+    assert result["skip_ratio"] == pytest.approx(2 / 3)
+    assert result["agent_steps"] == 2 * 9 * 3
+    # with a dying agent and masks
+    model = make_model(env_kwargs=dict(mask_in_obs=True))
+    result = evaluate_lazy_mappo(model, lambda: TargetMatchEnv(mask_in_obs=True), n_eval_episodes=1, deterministic=False)
+    assert result["agent_steps"] == 10 + 10 + 4
+
+
+def test_continuous_actions_on_simple_spread():
+    from mpe2 import simple_spread_v3
+
+    model = LazyMAPPO(
+        "MlpPolicy",
+        lambda: simple_spread_v3.parallel_env(N=2, max_cycles=10, continuous_actions=True),
+        n_envs=1,
+        max_skip=1,
+        n_steps=12,
+        batch_size=8,
+        n_epochs=1,
+        seed=0,
+    )
+    assert isinstance(model.env.action_space, spaces.Box)
+    model.learn(12)
+    data = model.rollout_buffer.data
+    assert data["actions"].shape[1] == 1 + 5
+    assert model.ep_info_buffer[0]["l"] == 10
