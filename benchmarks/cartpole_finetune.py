@@ -12,10 +12,17 @@ import time
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecEnv
 
 from benchmarks.common import command_line, update_readme, write_results
 from sb3_lazyact.common.evaluation import evaluate_lazy_policy
 from sb3_lazyact.quickstart import ENV_ID, FINETUNE_KWARGS, finetune_lazy, pretrain_ppo
+
+
+def eval_env(seed: int) -> VecEnv:
+    """:return: The raw evaluation env, its resets seeded from ``1000 + seed`` so that runs repeat exactly"""
+    return make_vec_env(ENV_ID, n_envs=1, seed=1000 + seed)
 
 
 def main() -> None:
@@ -32,19 +39,17 @@ def main() -> None:
     args = parser.parse_args()
     overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
     th.set_num_threads(1)
-    import gymnasium as gym
-
     runs = []
     for seed in args.seeds:
         ppo = pretrain_ppo(args.pretrain_timesteps, seed=seed)
-        ppo_eval = evaluate_lazy_policy(ppo, gym.make(ENV_ID), n_eval_episodes=args.episodes, count_flops=False)
+        ppo_eval = evaluate_lazy_policy(ppo, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False)
         for target in args.targets:
             start = time.perf_counter()
             lazy = finetune_lazy(ppo, target, args.finetune_timesteps, seed=seed, **overrides)
             seconds = time.perf_counter() - start
-            det = evaluate_lazy_policy(lazy, gym.make(ENV_ID), n_eval_episodes=args.episodes, count_flops=False)
+            det = evaluate_lazy_policy(lazy, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False)
             sto = evaluate_lazy_policy(
-                lazy, gym.make(ENV_ID), n_eval_episodes=args.episodes, count_flops=False, deterministic=False
+                lazy, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False, deterministic=False
             )
             run = dict(
                 seed=seed,
