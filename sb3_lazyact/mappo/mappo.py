@@ -55,8 +55,9 @@ class LazyMAPPO:
     with ``k + 1`` copies of ``a`` and the other agents repeat their queued action. Each decision is a semi-MDP
     transition of its agent: reward ``sum_i gamma^i r_i`` over its n primitive steps, discount ``gamma^n`` and
     cost ``1 - (1 - eps) * n`` (the ratio cost of :class:`sb3_lazyact.LazyPPO`). Where the env gives action
-    masks (``observation["action_mask"]`` or ``info["action_mask"]``) and a queued action becomes unavailable,
-    the queue is cleared and the agent decides afresh (an inference like any other). The Lagrange multiplier
+    masks (``observation["action_mask"]`` or ``info["action_mask"]``, ``Discrete`` action spaces) and a queued
+    action becomes unavailable, the queue is cleared and the agent decides afresh (an inference like any other);
+    masked actions get zero probability in the action head. The Lagrange multiplier
     alpha follows :class:`sb3_lazyact.LagrangianCallback` (once per ``alpha_update_interval`` gradient steps).
     ``max_skip=0`` is plain MAPPO with the same code.
 
@@ -80,6 +81,7 @@ class LazyMAPPO:
     steps per env. ``num_decisions`` counts agent decisions (actor inference rows). At the end of a rollout
     the pending queues are cleared, so a decision there is cut short (recorded with the steps it ran,
     bootstrapped with V of the state reached); with ``n_steps`` much larger than ``max_skip`` this is rare.
+    ``rollout/ep_rew_mean`` is the episode reward summed over the agents.
 
     :param policy: ``"MlpPolicy"`` or a :class:`sb3_lazyact.mappo.policies.LazyMAPPOPolicy` subclass
     :param env_fn: Returns a new PettingZoo ParallelEnv
@@ -621,7 +623,7 @@ class LazyMAPPO:
         cls: type[SelfLazyMAPPO], path: str, env_fn: Callable[[], Any], device: th.device | str = "cpu", **kwargs: Any
     ) -> SelfLazyMAPPO:
         """
-        Load a model saved with :meth:`save`.
+        Load a model saved with :meth:`save` (``torch.load`` with ``weights_only=False``: load only files you trust).
 
         :param path: File path
         :param env_fn: Returns a new ParallelEnv (the same kind as in training)
