@@ -424,3 +424,31 @@ def test_continuous_actions_on_simple_spread():
     data = model.rollout_buffer.data
     assert data["actions"].shape[1] == 1 + 5
     assert model.ep_info_buffer[0]["l"] == 10
+
+
+def test_the_constraint_moves_the_skip_ratio_from_a_policy_that_skips_nothing():
+    from sb3_lazyact.common.lagrangian import skip_ratio
+
+    ratios = {}
+    for target in (0.0, 0.5):
+        model = LazyMAPPO(
+            "MlpPolicy",
+            lambda: TargetMatchEnv(die_agent=None, max_steps=30),
+            n_envs=2,
+            max_skip=2,
+            target_skip_ratio=target,
+            n_steps=60,
+            batch_size=90,
+            n_epochs=4,
+            alpha_lr=1.0,
+            alpha_update_interval=4,
+            learning_rate=1e-3,
+            seed=0,
+            policy_kwargs=dict(initial_no_skip_prob=0.95),
+        )
+        model.learn(120)
+        assert skip_ratio(model.rollout_buffer.data["primitive_steps"]) < 0.1
+        model.learn(120 * 19, reset_num_timesteps=False)
+        ratios[target] = skip_ratio(model.rollout_buffer.data["primitive_steps"])
+        assert (model.alpha > 1.0) == (target > 0)
+    assert ratios[0.5] > 0.3 and ratios[0.5] > ratios[0.0] + 0.1, ratios
