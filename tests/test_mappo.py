@@ -452,3 +452,30 @@ def test_the_constraint_moves_the_skip_ratio_from_a_policy_that_skips_nothing():
         ratios[target] = skip_ratio(model.rollout_buffer.data["primitive_steps"])
         assert (model.alpha > 1.0) == (target > 0)
     assert ratios[0.5] > 0.3 and ratios[0.5] > ratios[0.0] + 0.1, ratios
+
+
+def test_options_pid_constant_cost_and_skip_learning_rate(tmp_path):
+    from sb3_lazyact.common.lagrangian import PIDLagrangianCallback
+
+    model = make_model(
+        env_kwargs=dict(die_agent=None, max_steps=100),
+        target_skip_ratio=0.5,
+        alpha_kp=2.0,
+        alpha_update_interval=1,
+        cost_type="constant",
+        skip_lr_scale=5.0,
+        learning_rate=1e-3,
+    )
+    assert isinstance(model.lagrangian_callback, PIDLagrangianCallback)
+    assert [group["lr"] for group in model.optimizer.param_groups] == [1e-3, pytest.approx(5e-3)]
+    assert model.optimizer.param_groups[1]["params"] == list(model.policy.skip_net.parameters())
+    force_skip(model, 0)
+    model.learn(20)
+    assert (model.rollout_buffer.data["costs"] == 1.0).all()
+    assert model.alpha > 0.0
+    model.save(str(tmp_path / "pid.pt"))
+    loaded = LazyMAPPO.load(str(tmp_path / "pid.pt"), lambda: TargetMatchEnv(die_agent=None, max_steps=100))
+    assert isinstance(loaded.lagrangian_callback, PIDLagrangianCallback)
+    assert loaded.alpha == model.alpha and loaded.lagrangian_callback.integral == model.lagrangian_callback.integral
+    with pytest.raises(ValueError, match="cost_type"):
+        make_model(cost_type="bad")

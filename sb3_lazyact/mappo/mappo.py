@@ -14,7 +14,12 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.utils import explained_variance, safe_mean
 from torch.nn import functional as F
 
-from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, skip_ratio
+from sb3_lazyact.common.lagrangian import (
+    LagrangianCallback,
+    PIDLagrangianCallback,
+    check_target_skip_ratio,
+    skip_ratio,
+)
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
 from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
@@ -23,6 +28,7 @@ from sb3_lazyact.mappo.vec_env import ParallelEnvPool
 SelfLazyMAPPO = TypeVar("SelfLazyMAPPO", bound="LazyMAPPO")
 
 COST_HORIZONS = ("myopic", "discounted")
+COST_TYPES = ("ratio", "constant")
 
 
 @dataclass
@@ -91,8 +97,14 @@ class LazyMAPPO:
     :param alpha_lr: Step size of the multiplier
     :param alpha_update_interval: Gradient steps between two multiplier adjustments
     :param initial_alpha: Starting alpha
+    :param alpha_kp: Proportional gain; ``alpha_kp`` or ``alpha_kd`` > 0 makes the multiplier a PID Lagrangian
+        (:class:`sb3_lazyact.common.lagrangian.PIDLagrangianCallback`, integral gain ``alpha_lr``)
+    :param alpha_kd: Derivative gain of the PID Lagrangian
+    :param cost_type: ``"ratio"``: cost ``1 - (1 - eps) * n`` per decision; ``"constant"``: 1 per decision
+        (the LazyAct authors' form)
     :param cost_horizon: ``"myopic"`` (cost advantage ``c_t - C(s_t)``) or ``"discounted"``
     :param learning_rate: Adam learning rate
+    :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
     :param n_steps: Primitive steps per env per rollout
     :param batch_size: Decisions per mini-batch
     :param n_epochs: Epochs per rollout
@@ -123,8 +135,12 @@ class LazyMAPPO:
         alpha_lr: float = 0.05,
         alpha_update_interval: int = 100,
         initial_alpha: float = 0.0,
+        alpha_kp: float = 0.0,
+        alpha_kd: float = 0.0,
+        cost_type: str = "ratio",
         cost_horizon: str = "myopic",
         learning_rate: float = 5e-4,
+        skip_lr_scale: float = 1.0,
         n_steps: int = 128,
         batch_size: int = 256,
         n_epochs: int = 5,
@@ -149,6 +165,10 @@ class LazyMAPPO:
         check_target_skip_ratio(target_skip_ratio, self.max_skip)
         if cost_horizon not in COST_HORIZONS:
             raise ValueError(f"cost_horizon must be one of {COST_HORIZONS}, got {cost_horizon!r}")
+        if cost_type not in COST_TYPES:
+            raise ValueError(f"cost_type must be one of {COST_TYPES}, got {cost_type!r}")
+        if isinstance(skip_lr_scale, bool) or not isinstance(skip_lr_scale, (int, float)) or not skip_lr_scale > 0:
+            raise ValueError(f"skip_lr_scale must be a float > 0, got {skip_lr_scale!r}")
         if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
             raise ValueError(f"n_steps must be an int >= 1 (primitive steps per env per rollout), got {n_steps!r}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 2:
@@ -168,8 +188,12 @@ class LazyMAPPO:
             alpha_lr=alpha_lr,
             alpha_update_interval=alpha_update_interval,
             initial_alpha=initial_alpha,
+            alpha_kp=alpha_kp,
+            alpha_kd=alpha_kd,
+            cost_type=cost_type,
             cost_horizon=cost_horizon,
             learning_rate=learning_rate,
+            skip_lr_scale=skip_lr_scale,
             n_steps=n_steps,
             batch_size=batch_size,
             n_epochs=n_epochs,
@@ -191,6 +215,8 @@ class LazyMAPPO:
         self.policy_class = policy_class
         self.n_envs = n_envs
         self.cost_horizon = cost_horizon
+        self.cost_type = cost_type
+        self.skip_lr_scale = float(skip_lr_scale)
         self.learning_rate = learning_rate
         self.n_steps = n_steps
         self.batch_size = batch_size
@@ -224,13 +250,32 @@ class LazyMAPPO:
             use_agent_id=use_agent_id,
             **(policy_kwargs or {}),
         ).to(self.device)
-        self.optimizer = th.optim.Adam(self.policy.parameters(), lr=learning_rate, eps=1e-5)
-        self.lagrangian_callback = LagrangianCallback(
-            target_skip_ratio=float(target_skip_ratio),
-            alpha_lr=alpha_lr,
-            update_interval=alpha_update_interval,
-            initial_alpha=initial_alpha,
+        skip_ids = {id(p) for p in self.policy.skip_net.parameters()}
+        self.optimizer = th.optim.Adam(
+            [
+                {"params": [p for p in self.policy.parameters() if id(p) not in skip_ids], "lr": learning_rate},
+                {"params": list(self.policy.skip_net.parameters()), "lr": learning_rate * self.skip_lr_scale},
+            ],
+            lr=learning_rate,
+            eps=1e-5,
         )
+        self.lagrangian_callback: LagrangianCallback
+        if alpha_kp or alpha_kd:
+            self.lagrangian_callback = PIDLagrangianCallback(
+                target_skip_ratio=float(target_skip_ratio),
+                kp=alpha_kp,
+                ki=alpha_lr,
+                kd=alpha_kd,
+                update_interval=alpha_update_interval,
+                initial_alpha=initial_alpha,
+            )
+        else:
+            self.lagrangian_callback = LagrangianCallback(
+                target_skip_ratio=float(target_skip_ratio),
+                alpha_lr=alpha_lr,
+                update_interval=alpha_update_interval,
+                initial_alpha=initial_alpha,
+            )
         self.value_normalizer = RunningMeanStd(shape=())
         self.rollout_buffer = MAPPODecisionBuffer(self.gamma, gae_lambda, self.device)
         self.num_timesteps = 0
@@ -322,7 +367,7 @@ class LazyMAPPO:
         """Record an agent's pending decision in the buffer and clear its queue."""
         pending = self._pending[env_idx].pop(agent)
         reward = pending.reward
-        cost = 1.0 - (1.0 - self.target_skip_ratio) * pending.steps
+        cost = 1.0 - (1.0 - self.target_skip_ratio) * pending.steps if self.cost_type == "ratio" else 1.0
         if bootstrap is not None:
             discount = self.gamma**pending.steps
             reward += discount * bootstrap[0]
