@@ -187,6 +187,102 @@ def _with_default_config(argv: list[str]) -> list[str]:
     return argv
 
 
+def make_parallel_env_fn(env_id: str, env_kwargs: dict[str, Any] | None = None) -> Any:
+    """
+    A factory of PettingZoo ParallelEnvs from an id: a module path (``"mpe2.simple_spread_v3"``) or a short name
+    looked up in mpe2 and PettingZoo's families (``"simple_spread_v3"``).
+
+    :param env_id: Env id
+    :param env_kwargs: Keyword arguments of the module's ``parallel_env``
+    :return: A function returning a new ParallelEnv
+    :raises ValueError: for an id no package provides
+    """
+    import importlib
+
+    candidates = (
+        [env_id]
+        if "." in env_id
+        else [f"mpe2.{env_id}"] + [f"pettingzoo.{family}.{env_id}" for family in ("butterfly", "sisl", "classic", "mpe")]
+    )
+    for name in candidates:
+        try:
+            module = importlib.import_module(name)
+        except ImportError:
+            continue
+        if hasattr(module, "parallel_env"):
+            kwargs = dict(env_kwargs or {})
+            return lambda: module.parallel_env(**kwargs)
+    raise ValueError(f"unknown multi-agent env {env_id!r}: no module with parallel_env among {candidates}")
+
+
+def _next_run_folder(log_folder: Path, algo: str, env_id: str) -> Path:
+    # rl-zoo's layout: <log folder>/<algo>/<env>_<n>, n one more than the highest existing run
+    algo_folder = log_folder / algo
+    runs = [int(p.name.rsplit("_", 1)[1]) for p in algo_folder.glob(f"{env_id}_*") if p.name.rsplit("_", 1)[1].isdigit()]
+    return algo_folder / f"{env_id}_{max(runs, default=0) + 1}"
+
+
+def train_lazy_mappo(argv: list[str]) -> Path:
+    """
+    ``train --algo lazy_mappo``: rl-zoo cannot train multi-agent, so this path reads ``zoo_configs/lazy_mappo.yml``
+    (same format: ``n_envs``, ``n_timesteps``, ``policy``, ``env_kwargs`` plus LazyMAPPO's arguments), takes
+    rl-zoo's flags (``--env``, ``-n``, ``-f``, ``--seed``, ``-conf``, ``-params``, ``--num-threads``,
+    ``--verbose``) and saves in rl-zoo's layout: ``<folder>/lazy_mappo/<env>_<n>/<env>.zip`` with
+    ``<env>/config.yml`` and ``<env>/args.yml`` beside it.
+
+    :param argv: The flags
+    :return: The run folder
+    """
+    import argparse
+
+    import torch as th
+    import yaml
+    from rl_zoo3.utils import StoreDict
+
+    from sb3_lazyact.mappo import LazyMAPPO
+
+    parser = argparse.ArgumentParser(prog="python -m sb3_lazyact.zoo train --algo lazy_mappo")
+    parser.add_argument("--algo", default="lazy_mappo", choices=["lazy_mappo"])
+    parser.add_argument("--env", default="simple_spread_v3")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=-1)
+    parser.add_argument("-f", "--log-folder", default="logs")
+    parser.add_argument("--seed", type=int, default=-1)
+    parser.add_argument("-conf", "--conf-file", default=str(CONFIG_DIR / "lazy_mappo.yml"))
+    parser.add_argument("-params", "--hyperparams", nargs="+", action=StoreDict, default={})
+    parser.add_argument("--num-threads", type=int, default=-1)
+    parser.add_argument("--verbose", type=int, default=1)
+    args = parser.parse_args(argv)
+    if args.num_threads > 0:
+        th.set_num_threads(args.num_threads)
+    with open(args.conf_file) as file:
+        configs = yaml.safe_load(file)
+    if args.env not in configs and "default" not in configs:
+        raise ValueError(f"no hyperparameters for lazy_mappo on {args.env!r} in {args.conf_file} (entries: {sorted(configs)})")
+    hyperparams = {**configs.get(args.env, configs.get("default", {})), **args.hyperparams}
+    saved_hyperparams = deepcopy(hyperparams)
+    allowed = (set(inspect.signature(LazyMAPPO.__init__).parameters) - {"self", "env_fn", "seed", "verbose"}) | {
+        "n_timesteps",
+        "env_kwargs",
+    }
+    unknown = sorted(set(hyperparams) - allowed)
+    if unknown:
+        raise ValueError(f"unknown hyperparameter(s) {unknown} for lazy_mappo in {args.conf_file}; allowed: {sorted(allowed)}")
+    n_timesteps = int(args.n_timesteps if args.n_timesteps > 0 else hyperparams.pop("n_timesteps"))
+    hyperparams.pop("n_timesteps", None)
+    env_fn = make_parallel_env_fn(args.env, hyperparams.pop("env_kwargs", None))
+    seed = None if args.seed < 0 else args.seed
+    policy = hyperparams.pop("policy", "MlpPolicy")
+    model = LazyMAPPO(policy, env_fn, seed=seed, verbose=args.verbose, **hyperparams)
+    model.learn(n_timesteps)
+    run = _next_run_folder(Path(args.log_folder), "lazy_mappo", args.env)
+    (run / args.env).mkdir(parents=True, exist_ok=True)
+    model.save(str(run / f"{args.env}.zip"))
+    (run / args.env / "config.yml").write_text(yaml.safe_dump(saved_hyperparams))
+    (run / args.env / "args.yml").write_text(yaml.safe_dump({**vars(args), "hyperparams": args.hyperparams}))
+    print(f"Saving to {run}")
+    return run
+
+
 def main(argv: list[str] | None = None) -> None:
     """
     ``python -m sb3_lazyact.zoo train ...`` runs rl-zoo's ``train`` with the lazy algorithms registered;
@@ -201,7 +297,9 @@ def main(argv: list[str] | None = None) -> None:
     register()
     saved_argv = sys.argv
     try:
-        if command == "train":
+        if command == "train" and "lazy_mappo" in rest:
+            train_lazy_mappo(rest)
+        elif command == "train":
             import rl_zoo3.train
 
             rl_zoo3.train.ExperimentManager = _lazy_experiment_manager()  # type: ignore[attr-defined]

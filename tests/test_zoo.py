@@ -117,3 +117,24 @@ def test_sb3_lazyact_command_dispatches_train_to_rl_zoo(tmp_path):
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert LazyPPO.load(tmp_path / "lazy_ppo" / "CartPole-v1_1" / "CartPole-v1.zip").max_skip == 9
+
+
+def test_lazy_mappo_trains_through_the_same_command(tmp_path):
+    pytest.importorskip("mpe2")
+    from sb3_lazyact.mappo import LazyMAPPO
+    from sb3_lazyact.zoo import make_parallel_env_fn
+
+    zoo(
+        "train", "--algo", "lazy_mappo", "--env", "simple_spread_v3", "-f", str(tmp_path), "-n", "1000", "--seed", "0",
+        "--num-threads", "1", "--verbose", "0", "-params", "n_envs:2", "n_steps:50", "batch_size:100",
+    )  # fmt: skip
+    run = tmp_path / "lazy_mappo" / "simple_spread_v3_1"
+    assert (run / "simple_spread_v3" / "config.yml").exists()
+    env_fn = make_parallel_env_fn("simple_spread_v3", {"N": 3, "max_cycles": 25, "continuous_actions": False})
+    model = LazyMAPPO.load(str(run / "simple_spread_v3.zip"), env_fn)
+    assert model.max_skip == 2 and model.target_skip_ratio == 0.4 and model.num_timesteps >= 1000
+    result = zoo("train", "--algo", "lazy_mappo", "--env", "simple_spread_v3", "-f", str(tmp_path), "-params", "max_skipp:2",
+                 check=False)  # fmt: skip
+    assert result.returncode != 0 and "max_skipp" in result.stderr
+    with pytest.raises(ValueError, match="unknown multi-agent env 'no_such_env_v0'"):
+        make_parallel_env_fn("no_such_env_v0")
