@@ -138,3 +138,17 @@ def test_lazy_mappo_trains_through_the_same_command(tmp_path):
     assert result.returncode != 0 and "max_skipp" in result.stderr
     with pytest.raises(ValueError, match="unknown multi-agent env 'no_such_env_v0'"):
         make_parallel_env_fn("no_such_env_v0")
+
+
+@pytest.mark.parametrize("env_id", ["Acrobot-v1", "LunarLander-v3", "MinAtar/Breakout-v1", "PongNoFrameskip-v4"])
+def test_every_config_entry_trains(tmp_path, env_id):
+    # PongNoFrameskip-v4 uses the `atari` entry: AtariWrapper and the 4-frame stack inside the LazyActWrapper
+    zoo(
+        "train", "--algo", "lazy_ppo", "--env", env_id, "-f", str(tmp_path), "-n", "300", "--seed", "0", "--num-threads", "1",
+        "--eval-freq", "-1", "-params", "n_envs:2", "n_steps:32", "batch_size:64",
+    )  # fmt: skip
+    (run,) = (tmp_path / "lazy_ppo").iterdir()
+    model = LazyPPO.load(next(run.glob("*.zip")))
+    assert model.max_skip == 9 and model.target_skip_ratio == 0.8
+    if env_id.startswith("Pong"):
+        assert model.observation_space.shape == (4, 84, 84)  # stacked per primitive step, channel-first for the CNN
