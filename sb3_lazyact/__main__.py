@@ -72,7 +72,6 @@ def run_eval(args: argparse.Namespace) -> str:
     from stable_baselines3 import PPO
 
     from sb3_lazyact.common.evaluation import evaluate_lazy_policy, format_evaluation_table
-    from sb3_lazyact.common.policies import LazyActorCriticPolicy
     from sb3_lazyact.ppo import LazyPPO
 
     try:
@@ -81,12 +80,16 @@ def run_eval(args: argparse.Namespace) -> str:
         raise CommandError(str(error)) from error
     baseline = None
     if args.baseline is not None:
+        from stable_baselines3.common.save_util import load_from_zip_file
+
+        path = _existing_zip(args.baseline, "--baseline")
+        data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
+        if data is not None and "max_skip" in data:
+            raise CommandError(f"--baseline must be a plain PPO model, {args.baseline} is a LazyPPO model")
         try:
-            baseline = PPO.load(_existing_zip(args.baseline, "--baseline"), device="cpu")
+            baseline = PPO.load(path, device="cpu")
         except ValueError as error:
             raise CommandError(f"--baseline: {error}") from error
-        if isinstance(baseline.policy, LazyActorCriticPolicy):
-            raise CommandError(f"--baseline must be a plain PPO model, {args.baseline} is a LazyPPO model")
 
     suffix = " (int8)" if args.quantize else ""
     options = dict(n_eval_episodes=args.episodes, deterministic=not args.stochastic, quantize=args.quantize)
