@@ -219,16 +219,15 @@ def test_quantized_copy_mostly_agrees_with_trained_model():
 
 def test_evaluate_with_quantize_acts_with_the_int8_copy():
     model = tiny_lazy(TargetEnv())
-    called = []  # the hook is copied onto the quantised layer too: record which layer ran
-    model.policy.skip_net.register_forward_hook(lambda module, inputs, output: called.append(module))
+    called = []
+    model.policy.skip_net.register_forward_hook(lambda module, inputs, output: called.append(inputs[0].shape[0]))
     result = evaluate_lazy_policy(model, TargetEnv(), n_eval_episodes=2, quantize=True)
-    assert result["quantized"] and result["inferences"] > 0
-    # decisions ran the int8 copy; only the FLOPs count ran the float network, once
-    assert [isinstance(module, DynamicQuantizedLinear) for module in called] == [True] * result["forward_calls"] + [False]
-    assert called[-1] is model.policy.skip_net
+    assert result["quantized"] and result["forward_calls"] > 0 and result["inferences"] > 0
+    assert called == [1]  # decisions ran the int8 copy; only the FLOPs count ran the float network, once
     assert result["flops_per_inference"] == count_inference_flops(model)
     assert result["flops"] == result["flops_per_inference"] * result["inferences"]
-    ppo = PPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, seed=0)
+    # a PPO straight after training (its distribution object holds non-leaf tensors, which deepcopy refuses)
+    ppo = PPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, n_epochs=1, seed=0).learn(16)
     plain = evaluate_lazy_policy(ppo, make_vec_env("CartPole-v1", seed=1), n_eval_episodes=2, quantize=True)
     assert plain["inferences"] == plain["steps"] and plain["quantized"]
 

@@ -3,7 +3,6 @@ Deployment helpers: an int8 copy of the acting network, and export of the determ
 TorchScript.
 """
 
-import copy
 import warnings
 from pathlib import Path
 
@@ -28,6 +27,22 @@ def _actor_critic_policy(model: BaseAlgorithm | ActorCriticPolicy) -> ActorCriti
     return policy
 
 
+def clone_policy(policy: ActorCriticPolicy) -> ActorCriticPolicy:
+    """
+    A fresh copy of a policy on the CPU, rebuilt from its constructor parameters and state dict (as SB3 loads a
+    policy). ``copy.deepcopy`` fails on a policy that has just been trained: SB3's distribution objects keep the
+    last forward's tensors, which are not graph leaves.
+
+    :param policy: The policy
+    :return: The copy, in evaluation mode
+    """
+    clone = type(policy)(**policy._get_constructor_parameters())
+    clone.load_state_dict(policy.state_dict())
+    clone = clone.to("cpu")
+    clone.set_training_mode(False)
+    return clone
+
+
 def quantize_acting_policy(model: BaseAlgorithm | ActorCriticPolicy, dtype: th.dtype = th.qint8) -> ActorCriticPolicy:
     """
     A copy of the policy whose ``nn.Linear`` layers are dynamically quantised
@@ -46,9 +61,7 @@ def quantize_acting_policy(model: BaseAlgorithm | ActorCriticPolicy, dtype: th.d
     """
     if dtype not in QUANTIZED_DTYPES:
         raise ValueError(f"dtype must be one of {QUANTIZED_DTYPES}, got {dtype!r}")
-    policy = _actor_critic_policy(model)
-    quantized = copy.deepcopy(policy).to("cpu")
-    quantized.set_training_mode(False)
+    quantized = clone_policy(_actor_critic_policy(model))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.filterwarnings("ignore", message=".*quantize_per_tensor.*", category=UserWarning)
@@ -119,10 +132,9 @@ class ObservationPreprocessor(nn.Module):
 
 
 def _categorical_mode(logits: th.Tensor) -> th.Tensor:
-    # The computation of SB3's CategoricalDistribution.mode() (torch's Categorical normalises the logits, then
-    # takes their softmax), so that exact ties resolve as in ``predict``
-    probs = th.softmax(logits - th.logsumexp(logits, dim=1, keepdim=True), dim=1)
-    return th.argmax(probs, dim=1)
+    # SB3's CategoricalDistribution.mode() takes the argmax of the probabilities softmax(logits - logsumexp); the
+    # argmax of the logits is the same index unless two probabilities round to the same float (an exact tie)
+    return th.argmax(logits, dim=1)
 
 
 class DeterministicLazyActor(nn.Module):
@@ -135,7 +147,8 @@ class DeterministicLazyActor(nn.Module):
     ``forward(obs)`` returns ``(k, action)``: ``k`` int64 of shape ``(batch,)``; ``action`` int64 of shape
     ``(batch,)`` for a ``Discrete`` inner action, ``(batch, n)`` for ``MultiDiscrete`` / ``MultiBinary``, float32
     ``(batch, d)`` for ``Box``. Discrete actions are 0-based like the flat actions of ``predict`` (add the env's
-    ``start`` if it has one). It gives the same ``(k, a)`` as ``model.predict(obs, deterministic=True)``.
+    ``start`` if it has one). It gives the same ``(k, a)`` as ``model.predict(obs, deterministic=True)``, except
+    where two probabilities round to the same float (SB3 then picks the lower index, this module the larger logit).
 
     :param policy: A LazyAct policy (its modules are shared, not copied: see :func:`build_lazy_actor` for a copy)
     :param transpose_image: See :class:`ObservationPreprocessor`
@@ -279,8 +292,7 @@ def build_lazy_actor(model: BaseAlgorithm | ActorCriticPolicy, transpose_image: 
     :param transpose_image: See :class:`ObservationPreprocessor`
     :return: The actor module
     """
-    policy = copy.deepcopy(_lazy_policy(model)).to("cpu")
-    policy.set_training_mode(False)
+    policy = clone_policy(_lazy_policy(model))
     actor = DeterministicLazyActor(policy, transpose_image=transpose_image).eval()
     actor.requires_grad_(False)
     return actor
@@ -339,6 +351,7 @@ __all__ = [
     "DeterministicLazyActor",
     "ObservationPreprocessor",
     "build_lazy_actor",
+    "clone_policy",
     "deterministic_actor",
     "example_observations",
     "export_lazy_actor",
