@@ -380,3 +380,38 @@ def test_learns_the_optimal_semi_mdp_values_of_a_small_env():
     np.testing.assert_allclose(skip_q[trained], skip_q_star[trained], atol=0.15)
     result = evaluate_lazy_policy(model, BlockEnv(), n_eval_episodes=2, count_flops=False)
     assert result["mean_reward"] == BlockEnv.horizon
+
+
+# rl-zoo's tuned DQN hyperparameters for MountainCar-v0 (n_timesteps 1.2e5), used for both algorithms
+ZOO_MOUNTAIN_CAR_DQN = dict(
+    learning_rate=4e-3,
+    batch_size=128,
+    buffer_size=10_000,
+    learning_starts=1000,
+    gamma=0.98,
+    target_update_interval=600,
+    train_freq=16,
+    gradient_steps=8,
+    exploration_fraction=0.2,
+    exploration_final_eps=0.07,
+    policy_kwargs=dict(net_arch=[256, 256]),
+)
+
+
+@pytest.mark.slow
+def test_reaches_the_return_of_dqn_on_mountain_car_with_fewer_decisions():
+    # About 10 minutes on 2 shared cores. Measured (seed 0): DQN -115.9, TempoDQN -101.2 at a deployed skip ratio
+    # of 0.61, 52925 decisions in 120000 training steps. On CartPole-v1 with rl-zoo's DQN hyperparameters TempoDQN
+    # reaches DQN's 500 on one seed in three: see benchmarks/results/tempo_cartpole.md
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env_id, steps, seed = "MountainCar-v0", 120_000, 0
+    dqn = DQN("MlpPolicy", env_id, seed=seed, **ZOO_MOUNTAIN_CAR_DQN).learn(steps)
+    dqn_return, _ = evaluate_policy(dqn, make_vec_env(env_id, seed=1000 + seed), n_eval_episodes=20)
+    tempo = TempoDQN("MlpPolicy", env_id, skip_dim=10, seed=seed, **ZOO_MOUNTAIN_CAR_DQN).learn(steps)
+    result = evaluate_lazy_policy(tempo, make_vec_env(env_id, seed=1000 + seed), n_eval_episodes=20, count_flops=False)
+    assert result["mean_reward"] >= dqn_return
+    assert result["mean_reward"] > -200, "the goal must be reached"
+    assert tempo.num_decisions < 0.8 * tempo.num_timesteps
+    assert result["inferences"] < 0.8 * result["steps"]
