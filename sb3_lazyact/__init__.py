@@ -1,5 +1,6 @@
 """sb3-lazyact: LazyAct for Stable-Baselines3, policies that learn when they may skip running their network."""
 
+from sb3_lazyact.baselines import TempoDQN
 from sb3_lazyact.common.deploy import DeterministicLazyActor, export_lazy_actor, quantize_acting_policy
 from sb3_lazyact.common.env_util import make_lazy_atari_env, make_lazy_env, make_lazy_vec_env
 from sb3_lazyact.common.evaluation import LazyRunner, count_inference_flops, evaluate_lazy_policy
@@ -18,6 +19,7 @@ __all__ = [
     "LazyPPO",
     "LazyRunner",
     "MinAtarCNN",
+    "TempoDQN",
     "__version__",
     "count_inference_flops",
     "evaluate_lazy_policy",
