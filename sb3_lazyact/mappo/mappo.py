@@ -20,6 +20,7 @@ from sb3_lazyact.common.lagrangian import (
     check_target_skip_ratio,
     skip_ratio,
 )
+from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
 from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
@@ -534,18 +535,16 @@ class LazyMAPPO:
                 )
                 values, cost_values = self.policy.values(batch.critic_inputs)
                 reward_advantages = batch.advantages
-                lagrangian_advantages = (reward_advantages - alpha * batch.cost_advantages) / (1.0 + alpha)
-                policy_loss = th.zeros((), device=self.device)
-                for log_ratio, advantages in (
-                    (skip_log_prob - batch.old_skip_log_prob, lagrangian_advantages),
-                    (action_log_prob - batch.old_action_log_prob, reward_advantages),
-                ):
-                    if self.normalize_advantage and len(advantages) > 1:
-                        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                    ratio = th.exp(log_ratio)
-                    clipped = th.clamp(ratio, 1 - self.clip_range, 1 + self.clip_range)
-                    policy_loss = policy_loss - th.min(advantages * ratio, advantages * clipped).mean()
-                    clip_fractions.append(th.mean((th.abs(ratio - 1) > self.clip_range).float()).item())
+                lagrangian_advantages = lagrangian_advantage(reward_advantages, batch.cost_advantages, alpha)
+                policy_loss, term_clip_fractions = clipped_surrogate_loss(
+                    [
+                        (skip_log_prob - batch.old_skip_log_prob, lagrangian_advantages),
+                        (action_log_prob - batch.old_action_log_prob, reward_advantages),
+                    ],
+                    self.clip_range,
+                    self.normalize_advantage,
+                )
+                clip_fractions.extend(term_clip_fractions)
                 value_loss = F.mse_loss(values, batch.returns)
                 cost_value_loss = F.mse_loss(cost_values, batch.cost_returns)
                 entropy_loss = -action_entropy.mean()

@@ -31,6 +31,7 @@ from sb3_lazyact.common.lagrangian import (
     check_target_skip_ratio,
     skip_ratio,
 )
+from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.wrappers import (
     LAZYACT_INFO_KEY,
@@ -532,8 +533,7 @@ class LazyPPO(OnPolicyAlgorithm):
                 cost_values = cost_values.flatten()
                 log_prob = skip_log_prob + action_log_prob
                 reward_advantages = rollout_data.advantages
-                # Lagrangian advantage, scaled by 1 / (1 + alpha) to keep its scale while alpha moves
-                lagrangian_advantages = (reward_advantages - alpha * rollout_data.cost_advantages) / (1.0 + alpha)
+                lagrangian_advantages = lagrangian_advantage(reward_advantages, rollout_data.cost_advantages, alpha)
                 if self.factored_policy_loss:
                     # The decision cost depends on k only: the action factor learns from the reward advantage,
                     # the skip factor from the Lagrangian one; each factor has its own clipped ratio
@@ -544,15 +544,8 @@ class LazyPPO(OnPolicyAlgorithm):
                     ]
                 else:
                     terms = [(log_prob - rollout_data.old_log_prob, lagrangian_advantages)]
-                policy_loss = th.zeros((), device=self.device)
-                for log_ratio_term, advantages in terms:
-                    if self.normalize_advantage and len(advantages) > 1:
-                        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                    ratio = th.exp(log_ratio_term)
-                    policy_loss_1 = advantages * ratio
-                    policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
-                    policy_loss = policy_loss - th.min(policy_loss_1, policy_loss_2).mean()
-                    clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
+                policy_loss, term_clip_fractions = clipped_surrogate_loss(terms, clip_range, self.normalize_advantage)
+                clip_fractions.extend(term_clip_fractions)
                 pg_losses.append(policy_loss.item())
 
                 if self.clip_range_vf is None:

@@ -1,0 +1,18 @@
+import pytest
+import torch as th
+
+from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
+
+
+def test_lagrangian_advantage():
+    combined = lagrangian_advantage(th.tensor([2.0, 0.0]), th.tensor([1.0, -1.0]), alpha=3.0)
+    th.testing.assert_close(combined, th.tensor([(2.0 - 3.0) / 4.0, 3.0 / 4.0]))
+
+
+def test_clipped_surrogate_loss_sums_its_terms_and_clips():
+    advantages = th.tensor([1.0, -1.0])
+    # ratios e^0.5 ~ 1.65 (clipped to 1.2 for the positive advantage) and 1
+    terms = [(th.tensor([0.5, 0.0]), advantages), (th.zeros(2), advantages)]
+    loss, clip_fractions = clipped_surrogate_loss(terms, clip_range=0.2, normalize_advantage=False)
+    assert loss.item() == pytest.approx(-(1.2 - 1.0) / 2 - 0.0)
+    assert clip_fractions == [0.5, 0.0]
