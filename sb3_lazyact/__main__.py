@@ -83,12 +83,12 @@ def run_eval(args: argparse.Namespace) -> str:
         from stable_baselines3.common.save_util import load_from_zip_file
 
         path = _existing_zip(args.baseline, "--baseline")
-        data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
-        if data is not None and "max_skip" in data:
-            raise CommandError(f"--baseline must be a plain PPO model, {args.baseline} is a LazyPPO model")
         try:
+            data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
+            if data is not None and "max_skip" in data:
+                raise CommandError(f"--baseline must be a plain PPO model, {args.baseline} is a LazyPPO model")
             baseline = PPO.load(path, device="cpu")
-        except ValueError as error:
+        except ValueError as error:  # not a zip file, or not an SB3 model
             raise CommandError(f"--baseline: {error}") from error
 
     suffix = " (int8)" if args.quantize else ""

@@ -91,6 +91,13 @@ def test_eval_errors(saved_models, tmp_path, capsys):
     assert f"error: --baseline {missing} does not exist" in capsys.readouterr().err
     assert main(["eval", str(lazy_path), "--env", ENV_ID, "--baseline", str(lazy_path)]) == 2
     assert "--baseline must be a plain PPO model" in capsys.readouterr().err
+    not_a_zip = tmp_path / "notes.txt"
+    not_a_zip.write_text("not a model")
+    assert main(["eval", str(not_a_zip), "--env", ENV_ID]) == 2
+    assert "wasn't a zip-file" in capsys.readouterr().err
+    assert main(["eval", str(lazy_path), "--env", ENV_ID, "--baseline", str(not_a_zip)]) == 2
+    captured = capsys.readouterr()
+    assert "error: --baseline:" in captured.err and "wasn't a zip-file" in captured.err and "Traceback" not in captured.err
     assert main(["eval", str(lazy_path), "--env", "NoSuchEnv-v0"]) == 2
     assert "error: --env 'NoSuchEnv-v0' cannot be made" in capsys.readouterr().err
     assert main(["eval", str(lazy_path), "--env", "MountainCar-v0"]) == 2
