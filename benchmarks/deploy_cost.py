@@ -90,7 +90,9 @@ TASKS: dict[str, dict[str, Any]] = {
                 features_extractor_class=MinAtarCNN, features_extractor_kwargs=dict(features_dim=128), net_arch=[]
             ),
         ),
-        lazy_timesteps=300_000,  # 150k gave a return of 3.5 against the PPO's 5.1; 300k gave 5.6 in a trial run
+        # the committed results use 150k (return 3.5 against the PPO's 5.1); 300k gave 5.6 at a skip ratio of 0.79
+        # in a run whose output was not kept
+        lazy_timesteps=150_000,
         max_skip=4,
         target_skip_ratio=0.7,
         lazy_kwargs=dict(
