@@ -1,9 +1,12 @@
 """
-Command line (also installed as ``sb3-lazyact``): ``demo``, ``eval MODEL.zip --env ENV_ID``, and rl-zoo's
-``train`` / ``enjoy`` with the lazy algorithms registered.
+Command line (also installed as ``sb3-lazyact``): ``demo``, ``eval MODEL.zip --env ENV_ID``,
+``grid MODEL --env PETTINGZOO_ENV`` (a LazyMAPPO decision grid as PNG), and rl-zoo's ``train`` / ``enjoy`` with the
+lazy algorithms registered.
 """
 
 import argparse
+import ast
+import pickle
 import sys
 from pathlib import Path
 from typing import Any
@@ -123,6 +126,58 @@ def run_eval(args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
+def _env_kwarg(text: str) -> tuple[str, Any]:
+    # rl-zoo's KEY:VALUE convention (--env-kwargs N:5 max_cycles:25), the value a Python literal
+    key, separator, value = text.partition(":")
+    if not separator or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY:VALUE (e.g. N:5), got {text!r}")
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key, value
+
+
+def run_grid(args: argparse.Namespace) -> str:
+    """
+    The ``grid`` subcommand: run one evaluation episode of a saved LazyMAPPO and save its decision grid (agents
+    x primitive steps, filled where the agent ran inference) as PNG.
+
+    :param args: Parsed arguments
+    :return: The report to print
+    :raises CommandError: for a missing or unreadable model file, an unknown env or mismatched spaces
+    """
+    from sb3_lazyact.mappo import LazyMAPPO, evaluate_lazy_mappo, plot_decision_grid
+    from sb3_lazyact.zoo import make_parallel_env_fn
+
+    if not Path(args.model).is_file():
+        raise CommandError(f"MODEL: no such file: {args.model}")
+    try:
+        env_fn = make_parallel_env_fn(args.env, dict(args.env_kwargs or []))
+        model = LazyMAPPO.load(args.model, env_fn, n_envs=1)
+    except (ValueError, TypeError) as error:
+        raise CommandError(str(error)) from error
+    except (KeyError, RuntimeError, pickle.UnpicklingError) as error:
+        raise CommandError(f"MODEL: {args.model} is not a LazyMAPPO model saved with model.save() ({error})") from error
+    try:
+        result = evaluate_lazy_mappo(
+            model, env_fn, n_eval_episodes=1, deterministic=not args.stochastic, seed=args.seed, return_decision_grids=True
+        )
+    except ValueError as error:
+        raise CommandError(str(error)) from error
+    grid = result["decision_grids"][0]
+    agents = list(model.env.possible_agents)
+    mode = "stochastic" if args.stochastic else "deterministic"
+    title = (
+        f"{args.env}, {mode}, seed {args.seed}: return {result['mean_reward']:.1f}, "
+        f"skip ratio {result['skip_ratio']:.2f}, inference in {grid.mean():.0%} of agent-steps"
+    )
+    path = plot_decision_grid(grid, args.output, agent_names=agents, title=title)
+    return (
+        f"{title}\n{result['inferences']} inferences over {result['agent_steps']} agent-steps "
+        f"({len(agents)} agents x {grid.shape[1]} steps); wrote {path}"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """:return: The parser of ``python -m sb3_lazyact``"""
     parser = argparse.ArgumentParser(prog="python -m sb3_lazyact", description="sb3-lazyact command line")
@@ -150,6 +205,21 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the mode")
     evaluate.add_argument("--seed", type=int, default=0, help="seed of the env's first reset (default 0)")
     evaluate.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+
+    grid = commands.add_parser(
+        "grid",
+        help="save the decision grid (agents x steps, filled where the agent ran inference) of a LazyMAPPO as PNG",
+        description="Run one evaluation episode of a saved LazyMAPPO model and save its decision grid as PNG.",
+    )
+    grid.add_argument("model", metavar="MODEL", help="a LazyMAPPO model saved with model.save()")
+    grid.add_argument("--env", required=True, help="PettingZoo env: module path (mpe2.simple_spread_v3) or short name")
+    grid.add_argument(
+        "--env-kwargs", type=_env_kwarg, nargs="*", metavar="KEY:VALUE", help="arguments of parallel_env (e.g. N:5)"
+    )
+    grid.add_argument("--output", default="decision_grid.png", help="PNG path (default decision_grid.png)")
+    grid.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the mode")
+    grid.add_argument("--seed", type=int, default=0, help="seed of the episode's reset (default 0)")
+    grid.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     return parser
 
 
@@ -180,9 +250,9 @@ def main(argv: list[str] | None = None) -> int:
             n_eval_episodes=args.episodes,
         )
         print(format_demo(result))
-    elif args.command == "eval":
+    elif args.command in ("eval", "grid"):
         try:
-            print(run_eval(args))
+            print(run_eval(args) if args.command == "eval" else run_grid(args))
         except CommandError as error:
             print(f"error: {error}", file=sys.stderr)
             return 2

@@ -1,6 +1,7 @@
 """Deployment of a lazy policy: an action-queue runner and inference / FLOPs / time accounting."""
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -304,8 +305,8 @@ def check_env_matches_model(policy: ActorCriticPolicy, env: VecEnv) -> None:
 
 
 def evaluate_lazy_policy(
-    model: BaseAlgorithm | ActorCriticPolicy,
-    env: gym.Env | VecEnv | str,
+    model: Any,
+    env: gym.Env | VecEnv | str | Callable[[], Any],
     n_eval_episodes: int = 10,
     deterministic: bool = True,
     count_flops: bool = True,
@@ -319,8 +320,14 @@ def evaluate_lazy_policy(
     in the spirit of SB3's ``evaluate_policy``: episodes are split evenly across the envs of a VecEnv, and
     the ``Monitor`` statistics (raw rewards, primitive lengths) are used where the env has a Monitor.
 
-    :param model: A LazyPPO or PPO model, or its policy
-    :param env: Raw env id, gymnasium env or VecEnv (without LazyActWrapper)
+    A :class:`sb3_lazyact.LazyMAPPO` model is evaluated with per-agent action queues by
+    :func:`sb3_lazyact.mappo.evaluate_lazy_mappo`; ``env`` is then a function returning a new PettingZoo
+    ParallelEnv, and the same keys are returned, counted per agent-step (``steps`` sums the live agents' primitive
+    steps, ``inferences`` the agents' actor rows, ``mean_reward`` the episode reward summed over the agents).
+    ``acting_policy``, ``quantize`` and ``use_actor_module`` do not apply to it (a ValueError if set).
+
+    :param model: A LazyPPO or PPO model, or its policy, or a LazyMAPPO model
+    :param env: Raw env id, gymnasium env or VecEnv (without LazyActWrapper); for LazyMAPPO a ParallelEnv factory
     :param n_eval_episodes: Episodes to run (>= 1)
     :param deterministic: Use the mode of the policy
     :param count_flops: Count the FLOPs of one inference with ``torch.utils.flop_counter``
@@ -337,12 +344,27 @@ def evaluate_lazy_policy(
     """
     if isinstance(n_eval_episodes, bool) or not isinstance(n_eval_episodes, int) or n_eval_episodes < 1:
         raise ValueError(f"n_eval_episodes must be an int >= 1, got {n_eval_episodes!r}")
+    from sb3_lazyact.mappo import LazyMAPPO, evaluate_lazy_mappo
+
+    if isinstance(model, LazyMAPPO):
+        if not callable(env) or isinstance(env, (gym.Env, VecEnv)):
+            raise TypeError(
+                f"env must be a function returning a new PettingZoo ParallelEnv for a LazyMAPPO model, got {env!r}"
+            )
+        if quantize or acting_policy is not None or not use_actor_module:
+            raise ValueError("quantize, acting_policy and use_actor_module=False are not supported for LazyMAPPO models")
+        result = evaluate_lazy_mappo(
+            model, env, n_eval_episodes=n_eval_episodes, deterministic=deterministic, count_flops=count_flops
+        )
+        if not return_episode_rewards:
+            del result["episode_rewards"], result["episode_lengths"]
+        return result
     policy = _policy_of(model)
     if quantize:
         if acting_policy is not None:
             raise ValueError("quantize=True builds its own acting_policy: pass one or the other, got both")
         acting_policy = quantize_acting_policy(policy)
-    vec_env = _as_raw_vec_env(env)
+    vec_env = _as_raw_vec_env(env)  # type: ignore[arg-type]
     check_env_matches_model(policy, vec_env)
     is_monitored = is_vecenv_wrapped(vec_env, VecMonitor) or vec_env.env_is_wrapped(Monitor)[0]
 

@@ -639,6 +639,15 @@ class LazyMAPPO:
             for agent, flat in zip(agents, actions_np, strict=True)
         }
 
+    def _space_signature(self) -> dict[str, Any]:
+        # What a saved model must find again in the env it is loaded with
+        return {
+            "obs_dim": self.env.obs_dim,
+            "state_dim": self.env.state_dim,
+            "n_agents": self.env.n_agents,
+            "action_space": repr(self.env.action_space),
+        }
+
     def save(self, path: str) -> None:
         """
         Save the constructor arguments, the policy and optimiser weights, alpha and the multiplier's state,
@@ -650,6 +659,7 @@ class LazyMAPPO:
             {
                 "policy_class": self.policy_class,
                 "init_kwargs": self._init_kwargs,
+                "spaces": self._space_signature(),
                 "policy": self.policy.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "lagrangian": self.lagrangian_callback.__getstate__(),
@@ -679,6 +689,10 @@ class LazyMAPPO:
         init_kwargs = dict(data["init_kwargs"])
         init_kwargs.update(kwargs)
         model = cls(data["policy_class"], env_fn, device=device, **init_kwargs)
+        saved, current = data.get("spaces"), model._space_signature()
+        if saved is not None and saved != current:
+            differences = ", ".join(f"{key} {saved[key]} (env: {current[key]})" for key in saved if saved[key] != current[key])
+            raise ValueError(f"env mismatch: the model in {path} was saved with {differences}")
         model.policy.load_state_dict(data["policy"])
         model.optimizer.load_state_dict(data["optimizer"])
         model.lagrangian_callback.__setstate__(data["lagrangian"])

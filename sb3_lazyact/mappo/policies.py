@@ -186,6 +186,17 @@ class LazyMAPPOPolicy(nn.Module):
         skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
         return actions, skip_log_prob, action_log_prob
 
+    def decide(self, observations: th.Tensor, masks: th.Tensor | None = None, deterministic: bool = True) -> th.Tensor:
+        """
+        The deployment forward: one decision per row, without the log-probabilities training needs.
+
+        :param observations: Agent observations
+        :param masks: Optional action masks
+        :param deterministic: Take the modes instead of sampling
+        :return: Flat actions ``[k, *a]``
+        """
+        return self.distribution(observations, masks).get_actions(deterministic=deterministic)
+
     def values(self, critic_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
         :param critic_inputs: Rows from :meth:`critic_input`
