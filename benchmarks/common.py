@@ -8,7 +8,18 @@ from pathlib import Path
 from typing import Any
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
-PACKAGES = ("sb3-lazyact", "stable-baselines3", "gymnasium", "torch", "numpy")
+PACKAGES = (
+    "sb3-lazyact",
+    "stable-baselines3",
+    "sb3-contrib",
+    "gymnasium",
+    "torch",
+    "numpy",
+    "pettingzoo",
+    "mpe2",
+    "minatar",
+    "ale-py",
+)
 
 
 def versions() -> dict[str, str]:

@@ -479,3 +479,46 @@ def test_options_pid_constant_cost_and_skip_learning_rate(tmp_path):
     assert loaded.alpha == model.alpha and loaded.lagrangian_callback.integral == model.lagrangian_callback.integral
     with pytest.raises(ValueError, match="cost_type"):
         make_model(cost_type="bad")
+
+
+def test_from_mappo_starts_acting_as_the_pretrained_mappo_and_fine_tunes(tmp_path):
+    env_fn = lambda: TargetMatchEnv(die_agent=None)  # noqa: E731
+    mappo = make_model(env_kwargs=dict(die_agent=None), max_skip=0, n_steps=12, learning_rate=3e-3)
+    mappo.learn(120)
+    mappo.save(str(tmp_path / "mappo.pt"))
+    lazy = LazyMAPPO.from_mappo(str(tmp_path / "mappo.pt"), env_fn, max_skip=2, target_skip_ratio=0.4, initial_no_skip_prob=0.99)
+    assert lazy.max_skip == 2 and lazy.n_steps == 12 and lazy.learning_rate == 3e-3 and lazy.num_timesteps == 0
+    observations = th.as_tensor(np.eye(3, dtype=np.float32))
+    with th.no_grad():
+        pretrained = mappo.policy.distribution(observations)
+        converted = lazy.policy.distribution(observations)
+        skips = th.zeros(3)
+        for k in range(3):  # the action does not depend on k at first
+            th.testing.assert_close(
+                converted.action_distribution(skips + k).distribution.probs,
+                pretrained.action_distribution(skips).distribution.probs,
+            )
+        th.testing.assert_close(converted.skip_distribution.distribution.probs[:, 0], th.full((3,), 0.99))
+        critic_inputs = th.rand(4, mappo.policy.critic_dim)
+        th.testing.assert_close(lazy.policy.values(critic_inputs)[0], mappo.policy.values(critic_inputs)[0])
+    assert lazy.value_normalizer.mean == pytest.approx(mappo.value_normalizer.mean)
+    # trainable="heads" leaves the MLPs as they were; "all" moves them
+    heads = LazyMAPPO.from_mappo(mappo, env_fn, target_skip_ratio=0.4, trainable="heads")
+    actor_before = [p.clone() for p in heads.policy.actor.parameters()]
+    skip_before = heads.policy.skip_net.weight.clone()
+    heads.learn(36)
+    assert all(th.equal(a, b) for a, b in zip(actor_before, heads.policy.actor.parameters(), strict=True))
+    assert not th.equal(skip_before, heads.policy.skip_net.weight)
+    heads.save(str(tmp_path / "heads.pt"))
+    assert LazyMAPPO.load(str(tmp_path / "heads.pt"), env_fn).trainable == "heads"
+    lazy.learn(36)
+    assert not all(th.equal(a, b) for a, b in zip(mappo.policy.actor.parameters(), lazy.policy.actor.parameters(), strict=True))
+    # bad input
+    with pytest.raises(ValueError, match="max_skip=0"):
+        LazyMAPPO.from_mappo(lazy, env_fn)
+    with pytest.raises(TypeError, match="must be a LazyMAPPO"):
+        LazyMAPPO.from_mappo(object(), env_fn)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="trainable must be one of"):
+        LazyMAPPO.from_mappo(mappo, env_fn, trainable="last")
+    with pytest.raises(ValueError, match="env mismatch"):
+        LazyMAPPO.from_mappo(mappo, lambda: TargetMatchEnv(die_agent=None, with_state=True))

@@ -30,6 +30,25 @@ SelfLazyMAPPO = TypeVar("SelfLazyMAPPO", bound="LazyMAPPO")
 
 COST_HORIZONS = ("myopic", "discounted")
 COST_TYPES = ("ratio", "constant")
+TRAINABLE_CHOICES = ("all", "heads")
+# Arguments a fine-tuned model takes over from the MAPPO it starts from (from_mappo), unless overridden
+INHERITED_ARGUMENTS = (
+    "n_envs",
+    "learning_rate",
+    "n_steps",
+    "batch_size",
+    "n_epochs",
+    "gamma",
+    "gae_lambda",
+    "clip_range",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+    "normalize_value",
+    "normalize_advantage",
+    "use_agent_id",
+    "seed",
+)
 
 
 @dataclass
@@ -120,6 +139,8 @@ class LazyMAPPO:
     :param normalize_value: Value normalisation of the reward critic
     :param normalize_advantage: Normalise advantages per mini-batch
     :param use_agent_id: Append the agent's one-hot id to the critic input
+    :param trainable: ``"all"`` trains every parameter; ``"heads"`` (for fine-tuning, see :meth:`from_mappo`) only
+        the last layers: ``skip_net``, ``action_net`` (and ``log_std``), ``value_net`` and ``cost_value_net``
     :param policy_kwargs: Extra arguments of the policy (``net_arch``, ``activation_fn``, ``initial_no_skip_prob``, ...)
     :param verbose: 1 logs to stdout
     :param seed: Seed of torch, numpy and the first env resets
@@ -156,6 +177,7 @@ class LazyMAPPO:
         normalize_value: bool = True,
         normalize_advantage: bool = True,
         use_agent_id: bool = False,
+        trainable: str = "all",
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
         seed: int | None = None,
@@ -174,6 +196,8 @@ class LazyMAPPO:
             raise ValueError(f"n_steps must be an int >= 1 (primitive steps per env per rollout), got {n_steps!r}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 2:
             raise ValueError(f"batch_size must be an int > 1, got {batch_size!r}")
+        if trainable not in TRAINABLE_CHOICES:
+            raise ValueError(f"trainable must be one of {TRAINABLE_CHOICES}, got {trainable!r}")
         if isinstance(policy, str):
             if policy != "MlpPolicy":
                 raise ValueError(f"policy must be 'MlpPolicy' or a LazyMAPPOPolicy class, got {policy!r}")
@@ -209,11 +233,13 @@ class LazyMAPPO:
             normalize_value=normalize_value,
             normalize_advantage=normalize_advantage,
             use_agent_id=use_agent_id,
+            trainable=trainable,
             policy_kwargs=policy_kwargs,
             verbose=verbose,
             seed=seed,
         )
         self.policy_class = policy_class
+        self.trainable = trainable
         self.n_envs = n_envs
         self.cost_horizon = cost_horizon
         self.cost_type = cost_type
@@ -251,10 +277,14 @@ class LazyMAPPO:
             use_agent_id=use_agent_id,
             **(policy_kwargs or {}),
         ).to(self.device)
+        trainable_params = self.trainable_parameters()
+        trainable_ids = {id(p) for p in trainable_params}
+        for param in self.policy.parameters():
+            param.requires_grad_(id(param) in trainable_ids)
         skip_ids = {id(p) for p in self.policy.skip_net.parameters()}
         self.optimizer = th.optim.Adam(
             [
-                {"params": [p for p in self.policy.parameters() if id(p) not in skip_ids], "lr": learning_rate},
+                {"params": [p for p in trainable_params if id(p) not in skip_ids], "lr": learning_rate},
                 {"params": list(self.policy.skip_net.parameters()), "lr": learning_rate * self.skip_lr_scale},
             ],
             lr=learning_rate,
@@ -291,6 +321,90 @@ class LazyMAPPO:
         self.ep_info_buffer: deque[dict[str, float]] = deque(maxlen=100)
         self._needs_reset = True
         self._logger: Logger | None = None
+
+    def trainable_parameters(self) -> list[th.nn.Parameter]:
+        """:return: The parameters the optimiser updates (see ``trainable``)"""
+        if self.trainable == "all":
+            return list(self.policy.parameters())
+        heads = [self.policy.skip_net, self.policy.action_net, self.policy.value_net, self.policy.cost_value_net]
+        params = [p for head in heads for p in head.parameters()]
+        if self.policy.log_std is not None:
+            params.append(self.policy.log_std)
+        return params
+
+    @classmethod
+    def from_mappo(
+        cls: type[SelfLazyMAPPO],
+        mappo_model: "LazyMAPPO | str",
+        env_fn: Callable[[], Any],
+        max_skip: int = 2,
+        target_skip_ratio: float = 0.0,
+        trainable: str = "all",
+        initial_no_skip_prob: float = 0.95,
+        **kwargs: Any,
+    ) -> SelfLazyMAPPO:
+        """
+        Build a LazyMAPPO from a MAPPO pre-trained without skipping (a LazyMAPPO with ``max_skip=0``, or the path it
+        was saved to), ready for constrained fine-tuning.
+
+        The actor and critic MLPs, the reward and cost value heads, the value normaliser and the action head
+        (its weight on ``onehot(k)`` copied from the pre-trained ``k = 0`` column to every k, so the action does
+        not depend on k at first) are copied, so the new model acts as the MAPPO did. The skip head starts with
+        zero weights and a bias that picks ``k = 0`` with probability ``initial_no_skip_prob``. The optimiser and
+        the counters start afresh; ``num_timesteps`` counts the fine-tuning steps.
+
+        Hyperparameters (``n_envs``, learning rate, rollout and PPO settings, ``normalize_value``, ``use_agent_id``,
+        ``seed``, ``policy_kwargs``) default to the MAPPO's; ``kwargs`` override them and pass any other argument.
+
+        :param mappo_model: The pre-trained model (``max_skip=0``) or its path
+        :param env_fn: Returns a new ParallelEnv (the kind the MAPPO was trained on)
+        :param max_skip: K of the new model
+        :param target_skip_ratio: eps
+        :param trainable: ``"all"`` or ``"heads"`` (see the class docstring)
+        :param initial_no_skip_prob: Initial ``P(k = 0)`` of the skip head
+        :return: The model
+        """
+        if isinstance(mappo_model, str) or hasattr(mappo_model, "__fspath__"):
+            mappo_model = LazyMAPPO.load(str(mappo_model), env_fn)
+        if not isinstance(mappo_model, LazyMAPPO):
+            raise TypeError(f"mappo_model must be a LazyMAPPO (or the path of one), got {type(mappo_model).__name__}")
+        if mappo_model.max_skip != 0:
+            raise ValueError(
+                f"mappo_model must be a MAPPO pre-trained without skipping (max_skip=0), got max_skip={mappo_model.max_skip}"
+            )
+        arguments = {name: mappo_model._init_kwargs[name] for name in INHERITED_ARGUMENTS}
+        policy_kwargs = dict(mappo_model._init_kwargs.get("policy_kwargs") or {})
+        policy_kwargs.update(kwargs.pop("policy_kwargs", None) or {})
+        policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
+        arguments.update(kwargs)
+        model = cls(
+            mappo_model.policy_class,
+            env_fn,
+            max_skip=max_skip,
+            target_skip_ratio=target_skip_ratio,
+            trainable=trainable,
+            policy_kwargs=policy_kwargs,
+            device=mappo_model.device,
+            **arguments,
+        )
+        pretrained_spaces, new_spaces = mappo_model._space_signature(), model._space_signature()
+        if pretrained_spaces != new_spaces:
+            raise ValueError(f"env mismatch: the MAPPO was trained with {pretrained_spaces}, env_fn gives {new_spaces}")
+        source, target = mappo_model.policy, model.policy
+        with th.no_grad():
+            for name in ("actor", "critic", "value_net", "cost_value_net"):
+                getattr(target, name).load_state_dict(getattr(source, name).state_dict())
+            latent_dim = source.action_net.in_features - 1
+            target_net = target.action_net
+            target_net.weight[:, :latent_dim] = source.action_net.weight[:, :latent_dim]
+            target_net.weight[:, latent_dim:] = source.action_net.weight[:, latent_dim:]  # broadcast the k = 0 column
+            target_net.bias.copy_(source.action_net.bias)
+            if source.log_std is not None and target.log_std is not None:
+                target.log_std.copy_(source.log_std)
+        model.value_normalizer.mean = np.copy(mappo_model.value_normalizer.mean)
+        model.value_normalizer.var = np.copy(mappo_model.value_normalizer.var)
+        model.value_normalizer.count = mappo_model.value_normalizer.count
+        return model
 
     # ------------------------------------------------------------------ properties
     @property

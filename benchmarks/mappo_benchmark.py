@@ -1,0 +1,283 @@
+"""
+MPE simple_spread_v3 (discrete actions, max_cycles=25; N=3 agents by default, ``--agents 5`` for the larger env):
+MAPPO (LazyMAPPO with max_skip=0) against LazyMAPPO (max_skip=2) at each skip target, every model under the
+same budget of primitive steps B (``--timesteps``):
+
+- ``MAPPO``: B steps without skipping (a snapshot at B/2 is kept for the fine-tuned rows);
+- ``LazyMAPPO scratch``: B steps from a fresh model;
+- ``LazyMAPPO fine-tuned``: ``LazyMAPPO.from_mappo`` of the MAPPO snapshot at B/2, then B/2 constrained steps.
+
+Each model is evaluated on the raw env with per-agent action queues (``evaluate_lazy_mappo``, which
+``evaluate_lazy_policy`` calls for LazyMAPPO models; 100 deterministic episodes on seeded resets,
+50 stochastic). Training curves (training episode return, training skip ratio and alpha
+against primitive steps) are logged every ``--curve-every`` steps and plotted; the first seed's LazyMAPPO at the
+highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
+torch with one thread each.
+
+    python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --targets 0.2 0.4 --timesteps 400000 --jobs 3
+    python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --targets 0.2 0.4 --timesteps 250000 --jobs 2
+"""
+
+import argparse
+import ast
+import multiprocessing
+import time
+from typing import Any
+
+import numpy as np
+import torch as th
+from mpe2 import simple_spread_v3
+
+from benchmarks.common import RESULTS_DIR, write_results
+from sb3_lazyact import LazyMAPPO
+from sb3_lazyact.mappo import evaluate_lazy_mappo, plot_decision_grid
+
+TRAIN_KWARGS: dict[str, Any] = dict(
+    n_envs=8,
+    n_steps=100,
+    batch_size=800,
+    n_epochs=5,
+    learning_rate=7e-4,
+    gamma=0.99,
+    alpha_lr=0.2,
+    alpha_update_interval=100,
+)
+LAZY_KWARGS: dict[str, Any] = dict(max_skip=2, policy_kwargs=dict(initial_no_skip_prob=0.95))
+DET_EPISODES, STOCH_EPISODES = 100, 50
+
+
+class SpreadFactory:
+    """A picklable ParallelEnv factory: ``simple_spread_v3.parallel_env(N=n_agents, max_cycles=25)``."""
+
+    def __init__(self, n_agents: int) -> None:
+        self.n_agents = n_agents
+
+    def __call__(self) -> Any:
+        return simple_spread_v3.parallel_env(N=self.n_agents, max_cycles=25, continuous_actions=False)
+
+
+def train_with_curve(model: LazyMAPPO, timesteps: int, curve_every: int, offset: int = 0) -> list[dict[str, float]]:
+    """
+    ``learn`` in chunks of ``curve_every`` primitive steps (whole rollouts, so the run is the same as one call),
+    recording the mean training episode return, the skip ratio of the last rollout and alpha after each chunk.
+
+    :param offset: Primitive steps the model was trained for before (added to the curve's x values)
+    :return: One point per chunk
+    """
+    curve = []
+    start_steps = model.num_timesteps
+    while model.num_timesteps - start_steps < timesteps:
+        model.learn(min(curve_every, timesteps - (model.num_timesteps - start_steps)), reset_num_timesteps=False)
+        steps = model.rollout_buffer.data["primitive_steps"]
+        returns = [info["r"] for info in model.ep_info_buffer]
+        curve.append(
+            dict(
+                timesteps=offset + model.num_timesteps,
+                train_return=float(np.mean(returns)) if returns else float("nan"),
+                train_skip_ratio=float(1.0 - len(steps) / max(1, int(np.sum(steps)))),
+                alpha=model.alpha,
+            )
+        )
+    return curve
+
+
+def evaluate(model: LazyMAPPO, env_fn: SpreadFactory, seed: int) -> dict[str, Any]:
+    """:return: Deterministic and stochastic evaluation numbers of ``model``"""
+    det = evaluate_lazy_mappo(model, env_fn, n_eval_episodes=DET_EPISODES, seed=1000 + seed)
+    stoch = evaluate_lazy_mappo(model, env_fn, n_eval_episodes=STOCH_EPISODES, deterministic=False, seed=2000 + seed)
+    return dict(
+        det_return=det["mean_reward"],
+        det_return_std=det["std_reward"],
+        det_skip_ratio=det["skip_ratio"],
+        det_inferences_per_agent_step=det["inferences"] / det["steps"],
+        det_flops=det["flops"],
+        stoch_return=stoch["mean_reward"],
+        stoch_skip_ratio=stoch["skip_ratio"],
+    )
+
+
+def run_seed(job: dict[str, Any]) -> dict[str, Any]:
+    """
+    Train and evaluate every model of one seed.
+
+    :param job: ``seed``, ``agents``, ``targets``, ``timesteps``, ``curve_every``, ``overrides``
+    :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
+    """
+    th.set_num_threads(1)
+    seed, timesteps, curve_every = job["seed"], job["timesteps"], job["curve_every"]
+    env_fn = SpreadFactory(job["agents"])
+    kwargs = {**TRAIN_KWARGS, **job["overrides"]}
+    rows, curves = [], {}
+
+    def finish(name: str, target: float, model: LazyMAPPO, curve: list[dict[str, float]], seconds: float) -> None:
+        row = dict(
+            seed=seed, model=name, target=target, alpha=model.alpha, train_seconds=seconds, **evaluate(model, env_fn, seed)
+        )
+        rows.append(row)
+        curves[f"{name} {target}"] = curve
+        print(f"seed {seed} {name} target {target}: {row}", flush=True)
+
+    start = time.perf_counter()
+    mappo = LazyMAPPO("MlpPolicy", env_fn, max_skip=0, seed=seed, **kwargs)
+    mappo_curve = train_with_curve(mappo, timesteps // 2, curve_every)
+    snapshot = RESULTS_DIR / f".mappo_snapshot_{job['agents']}_{seed}.pt"
+    mappo.save(str(snapshot))
+    mappo_curve += train_with_curve(mappo, timesteps - timesteps // 2, curve_every)
+    finish("MAPPO", 0.0, mappo, mappo_curve, time.perf_counter() - start)
+    grid = None
+    for target in job["targets"]:
+        start = time.perf_counter()
+        scratch = LazyMAPPO("MlpPolicy", env_fn, target_skip_ratio=target, seed=seed, **kwargs, **LAZY_KWARGS)
+        finish(
+            "LazyMAPPO scratch",
+            target,
+            scratch,
+            train_with_curve(scratch, timesteps, curve_every),
+            time.perf_counter() - start,
+        )
+        start = time.perf_counter()
+        tuned = LazyMAPPO.from_mappo(
+            str(snapshot),
+            env_fn,
+            max_skip=LAZY_KWARGS["max_skip"],
+            target_skip_ratio=target,
+            alpha_lr=kwargs["alpha_lr"],
+            alpha_update_interval=kwargs["alpha_update_interval"],
+        )
+        curve = train_with_curve(tuned, timesteps - timesteps // 2, curve_every, offset=timesteps // 2)
+        finish("LazyMAPPO fine-tuned", target, tuned, curve, time.perf_counter() - start)
+        if target == max(job["targets"]):
+            result = evaluate_lazy_mappo(tuned, env_fn, n_eval_episodes=1, seed=1000 + seed, return_decision_grids=True)
+            grid = result["decision_grids"][0]
+    snapshot.unlink()
+    return dict(rows=rows, curves=curves, grid=None if grid is None else grid.tolist())
+
+
+def plot_curves(curves: dict[str, list[list[dict[str, float]]]], path: Any, title: str) -> None:
+    """
+    Plot training return, training skip ratio and alpha against primitive steps: per model, the mean over seeds.
+
+    :param curves: Per model, one curve per seed
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for name, seed_curves in curves.items():
+        steps = [point["timesteps"] for point in seed_curves[0]]
+        for axis, key in zip(axes, ("train_return", "train_skip_ratio", "alpha"), strict=True):
+            values = np.mean([[point[key] for point in curve] for curve in seed_curves], axis=0)
+            axis.plot(steps, values, label=name)
+    for axis, label in zip(axes, ("training episode return", "skip ratio of the rollout", "alpha"), strict=True):
+        axis.set_xlabel("primitive steps")
+        axis.set_ylabel(label)
+    axes[0].legend(fontsize=7)
+    figure.suptitle(title)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--agents", type=int, default=3, help="N of simple_spread_v3")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--targets", type=float, nargs="+", default=[0.2, 0.4])
+    parser.add_argument("--timesteps", type=int, default=400_000, help="primitive-step budget B of every model")
+    parser.add_argument("--curve-every", type=int, default=40_000, help="primitive steps between curve points")
+    parser.add_argument("--jobs", type=int, default=1, help="seeds trained in parallel processes")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override hyperparameters (Python literals)")
+    parser.add_argument("--name", default=None, help="base name of the result files (default mappo_spread<N>)")
+    args = parser.parse_args()
+    overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
+    name = args.name or f"mappo_spread{args.agents}"
+    jobs = [
+        dict(
+            seed=seed,
+            agents=args.agents,
+            targets=args.targets,
+            timesteps=args.timesteps,
+            curve_every=args.curve_every,
+            overrides=overrides,
+        )
+        for seed in args.seeds
+    ]
+    if args.jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+            results = pool.map(run_seed, jobs)
+    else:
+        results = [run_seed(job) for job in jobs]
+    rows = [row for result in results for row in result["rows"]]
+
+    markdown = summary_table(rows, args)
+    print(markdown)
+    curves = {key: [result["curves"][key] for result in results] for key in results[0]["curves"]}
+    plot_curves(
+        curves,
+        RESULTS_DIR / f"{name}_curves.png",
+        f"simple_spread_v3 N={args.agents}: budget {args.timesteps} primitive steps, mean over seeds {args.seeds}",
+    )
+    grid = results[0]["grid"]
+    if grid is not None:
+        plot_decision_grid(
+            np.array(grid, dtype=bool),
+            RESULTS_DIR / f"{name}_grid.png",
+            agent_names=[f"agent_{i}" for i in range(args.agents)],
+            title=f"simple_spread N={args.agents}, LazyMAPPO fine-tuned eps={max(args.targets)}, "
+            f"seed {args.seeds[0]}: filled = inference",
+        )
+    raw = {
+        "rows": rows,
+        "curves": curves,
+        "grid": grid,
+        "train_kwargs": {**TRAIN_KWARGS, **overrides},
+        "lazy_kwargs": LAZY_KWARGS,
+    }
+    md_path, _ = write_results(name, markdown, raw)
+    print(f"wrote {md_path}")
+
+
+def summary_table(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
+    """:return: The per-run table, the per-model means and the issue's check (within 5 % of MAPPO, SR >= 0.35 at 0.4)"""
+    lines = [
+        f"simple_spread_v3 N={args.agents}, max_cycles 25, budget {args.timesteps} primitive steps per model, "
+        f"seeds {args.seeds}; "
+        f"evaluation {DET_EPISODES} deterministic / {STOCH_EPISODES} stochastic episodes, return summed over agents; "
+        "'vs MAPPO' is (return - MAPPO's) / |MAPPO's|, + is better.",
+        "",
+        "| model | target | seed | det. return | det. skip ratio | det. inferences / agent-step | stoch. return "
+        "| stoch. skip ratio | alpha | train s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        lines.append(
+            f"| {row['model']} | {row['target']} | {row['seed']} | {row['det_return']:.2f} +- {row['det_return_std']:.2f} | "
+            f"{row['det_skip_ratio']:.3f} | {row['det_inferences_per_agent_step']:.3f} | {row['stoch_return']:.2f} | "
+            f"{row['stoch_skip_ratio']:.3f} | {row['alpha']:.3f} | {row['train_seconds']:.0f} |"
+        )
+    lines += [
+        "",
+        "| model | target | det. return, mean over seeds (std) | vs MAPPO | det. skip ratio (min) "
+        "| fewer inferences than MAPPO |",
+        "|---|---|---|---|---|---|",
+    ]
+    groups: dict[tuple[str, float], list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["model"], row["target"]), []).append(row)
+    baseline = float(np.mean([r["det_return"] for r in groups[("MAPPO", 0.0)]]))
+    for (model, target), group in groups.items():
+        mean = float(np.mean([r["det_return"] for r in group]))
+        relative = (mean - baseline) / abs(baseline)
+        skip = [r["det_skip_ratio"] for r in group]
+        saved = 1.0 - float(np.mean([r["det_inferences_per_agent_step"] for r in group]))
+        lines.append(
+            f"| {model} | {target} | {mean:.2f} ({np.std([r['det_return'] for r in group]):.2f}) | {relative:+.1%} | "
+            f"{np.mean(skip):.3f} ({min(skip):.3f}) | {saved:.1%} |"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
