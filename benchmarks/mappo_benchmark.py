@@ -21,7 +21,9 @@ torch with one thread each.
 import argparse
 import ast
 import multiprocessing
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -120,7 +122,9 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     start = time.perf_counter()
     mappo = LazyMAPPO("MlpPolicy", env_fn, max_skip=0, seed=seed, **kwargs)
     mappo_curve = train_with_curve(mappo, timesteps // 2, curve_every)
-    snapshot = RESULTS_DIR / f".mappo_snapshot_{job['agents']}_{seed}.pt"
+    # the MAPPO at B/2, the start of the fine-tuned rows (a private temporary folder per job)
+    snapshot_dir = tempfile.TemporaryDirectory()
+    snapshot = Path(snapshot_dir.name) / "mappo.pt"
     mappo.save(str(snapshot))
     mappo_curve += train_with_curve(mappo, timesteps - timesteps // 2, curve_every)
     finish("MAPPO", 0.0, mappo, mappo_curve, time.perf_counter() - start)
@@ -149,7 +153,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         if target == max(job["targets"]):
             result = evaluate_lazy_mappo(tuned, env_fn, n_eval_episodes=1, seed=1000 + seed, return_decision_grids=True)
             grid = result["decision_grids"][0]
-    snapshot.unlink()
+    snapshot_dir.cleanup()
     return dict(rows=rows, curves=curves, grid=None if grid is None else grid.tolist())
 
 

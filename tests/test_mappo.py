@@ -486,7 +486,9 @@ def test_from_mappo_starts_acting_as_the_pretrained_mappo_and_fine_tunes(tmp_pat
     mappo = make_model(env_kwargs=dict(die_agent=None), max_skip=0, n_steps=12, learning_rate=3e-3)
     mappo.learn(120)
     mappo.save(str(tmp_path / "mappo.pt"))
-    lazy = LazyMAPPO.from_mappo(str(tmp_path / "mappo.pt"), env_fn, max_skip=2, target_skip_ratio=0.4, initial_no_skip_prob=0.99)
+    lazy = LazyMAPPO.from_mappo(
+        str(tmp_path / "mappo.pt"), env_fn, max_skip=2, target_skip_ratio=0.4, initial_no_skip_prob=0.99
+    )
     assert lazy.max_skip == 2 and lazy.n_steps == 12 and lazy.learning_rate == 3e-3 and lazy.num_timesteps == 0
     observations = th.as_tensor(np.eye(3, dtype=np.float32))
     with th.no_grad():
@@ -512,7 +514,9 @@ def test_from_mappo_starts_acting_as_the_pretrained_mappo_and_fine_tunes(tmp_pat
     heads.save(str(tmp_path / "heads.pt"))
     assert LazyMAPPO.load(str(tmp_path / "heads.pt"), env_fn).trainable == "heads"
     lazy.learn(36)
-    assert not all(th.equal(a, b) for a, b in zip(mappo.policy.actor.parameters(), lazy.policy.actor.parameters(), strict=True))
+    assert not all(
+        th.equal(a, b) for a, b in zip(mappo.policy.actor.parameters(), lazy.policy.actor.parameters(), strict=True)
+    )
     # bad input
     with pytest.raises(ValueError, match="max_skip=0"):
         LazyMAPPO.from_mappo(lazy, env_fn)

@@ -1,0 +1,49 @@
+"""LazyMAPPO learning on MPE simple_spread_v3: a short CI test (3 agents) and a slow one (5 agents)."""
+
+import pytest
+import torch as th
+from mpe2 import simple_spread_v3
+
+from sb3_lazyact import LazyMAPPO
+from sb3_lazyact.mappo import evaluate_lazy_mappo
+
+# benchmarks/mappo_benchmark.py's hyperparameters
+TRAIN_KWARGS = dict(
+    n_envs=8, n_steps=100, batch_size=800, n_epochs=5, learning_rate=7e-4, alpha_lr=0.2, alpha_update_interval=100
+)
+
+
+def spread(n_agents: int):
+    return lambda: simple_spread_v3.parallel_env(N=n_agents, max_cycles=25, continuous_actions=False)
+
+
+def train_and_evaluate(n_agents: int, target: float, timesteps: int) -> tuple[float, float, float]:
+    th.set_num_threads(1)
+    model = LazyMAPPO(
+        "MlpPolicy",
+        spread(n_agents),
+        max_skip=2,
+        target_skip_ratio=target,
+        seed=0,
+        policy_kwargs=dict(initial_no_skip_prob=0.95),
+        **TRAIN_KWARGS,
+    )
+    untrained = evaluate_lazy_mappo(model, spread(n_agents), n_eval_episodes=50, seed=1000)["mean_reward"]
+    model.learn(timesteps)
+    result = evaluate_lazy_mappo(model, spread(n_agents), n_eval_episodes=50, seed=1000)
+    return untrained, result["mean_reward"], result["skip_ratio"]
+
+
+def test_lazy_mappo_learns_simple_spread_and_skips_as_asked():
+    # 120k primitive steps (about a minute): a broken reward or cost path leaves the return near the untrained
+    # policy's (about -110) or the skip ratio near 0
+    untrained, trained, skip = train_and_evaluate(3, 0.4, 120_000)
+    assert trained > untrained + 25, (untrained, trained)
+    assert skip >= 0.35, skip
+
+
+@pytest.mark.slow
+def test_lazy_mappo_with_five_agents_follows_the_target():
+    untrained, trained, skip = train_and_evaluate(5, 0.4, 250_000)
+    assert trained > untrained + 40, (untrained, trained)
+    assert skip >= 0.35, skip
