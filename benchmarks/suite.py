@@ -150,6 +150,9 @@ PROFILES: dict[str, dict[str, Any]] = {
             "LunarLander-v3": (250_000, 100_000),
             "MinAtar/Breakout-v1": (250_000, 100_000),
         },
+        # TempoDQN trains at about 2 ms per primitive step here (a gradient step per 4 steps on two Q-networks), so
+        # the quick profile runs it on the two shortest tasks only; the paper profile on all
+        tempo_tasks=["CartPole-v1", "Acrobot-v1"],
         curve_every=20_000,
         mappo=[dict(agents=3, seeds=[0, 1, 2], timesteps=150_000), dict(agents=5, seeds=[0], timesteps=150_000)],
     ),
@@ -163,6 +166,7 @@ PROFILES: dict[str, dict[str, Any]] = {
             "MinAtar/Breakout-v1": (3_000_000, 1_000_000),
             **{f"{game}NoFrameskip-v4": (10_000_000, 2_000_000) for game in ATARI_GAMES},
         },
+        tempo_tasks=None,  # all
         curve_every=100_000,
         mappo=[dict(agents=3, seeds=[0, 1, 2], timesteps=2_000_000), dict(agents=5, seeds=[0, 1, 2], timesteps=2_000_000)],
     ),
@@ -297,12 +301,13 @@ def run_single_agent(job: dict[str, Any]) -> dict[str, Any]:
     seconds["PPO F"] = (time.perf_counter() - start, ppo.num_timesteps - steps_before)
     ppo_curve.points += ppo_curve_more.points
     add("PPO (P+F)", None, ppo, ppo_curve)
-    # one env, as rl-zoo's DQN hyperparameters assume
-    tempo_env = train_env(task, seed, lazy=False, n_envs=1)
-    tempo = TempoDQN(policy, tempo_env, skip_dim=MAX_SKIP + 1, seed=seed, **config["dqn_kwargs"])
-    tempo_curve = CurveCallback(job["curve_every"])
-    tempo.learn(pretrain + finetune, callback=tempo_curve)
-    add("TempoDQN (P+F)", None, tempo, tempo_curve)
+    if job["tempo"]:
+        # one env, as rl-zoo's DQN hyperparameters assume
+        tempo_env = train_env(task, seed, lazy=False, n_envs=1)
+        tempo = TempoDQN(policy, tempo_env, skip_dim=MAX_SKIP + 1, seed=seed, **config["dqn_kwargs"])
+        tempo_curve = CurveCallback(job["curve_every"])
+        tempo.learn(pretrain + finetune, callback=tempo_curve)
+        add("TempoDQN (P+F)", None, tempo, tempo_curve)
     ppo_rate = seconds["PPO F"][1] / seconds["PPO F"][0]
     throughput = {
         name: (steps / elapsed) / ppo_rate for name, (elapsed, steps) in seconds.items() if name.startswith("LazyPPO")
@@ -310,15 +315,16 @@ def run_single_agent(job: dict[str, Any]) -> dict[str, Any]:
     return dict(kind="single", task=task, seed=seed, rows=rows, curves=curves, throughput=throughput)
 
 
-# Rough CPU seconds per primitive step of each job kind, measured on the quick profile (for the job order only)
-COST_PER_STEP = {"CartPole-v1": 1.5e-3, "Acrobot-v1": 1.6e-3, "LunarLander-v3": 2.5e-3, "MinAtar/Breakout-v1": 2.2e-3}
+# Rough CPU seconds per primitive step of PPO + LazyPPO training, and of TempoDQN (2e-3), for the job order only
+COST_PER_STEP = {"CartPole-v1": 5e-4, "Acrobot-v1": 6e-4, "LunarLander-v3": 8e-4, "MinAtar/Breakout-v1": 7e-4}
 
 
 def job_cost(job: dict[str, Any]) -> float:
     """:return: An estimate of a job's CPU seconds, to start the longest jobs first"""
     if job["kind"] == "multi":
         return 4 * job["timesteps"] * job["agents"] / 3 / 1800
-    return (job["pretrain"] + job["finetune"]) * COST_PER_STEP.get(job["task"], 5e-3)
+    tempo = 2e-3 * (job["pretrain"] + job["finetune"]) if job["tempo"] else 0.0
+    return (job["pretrain"] + job["finetune"]) * COST_PER_STEP.get(job["task"], 5e-3) + tempo
 
 
 def run_job(job: dict[str, Any]) -> dict[str, Any]:
@@ -438,6 +444,9 @@ def single_agent_verdicts(rows: list[dict[str, Any]]) -> list[str]:
         score, saved = mean(group, "mean_reward"), 1.0 - mean(group, "inferences_per_step")
         parts = []
         for baseline in ("PPO (P)", "PPO (P+F)", "TempoDQN (P+F)"):
+            if (task, baseline) not in groups:
+                parts.append(f"no {baseline} in this profile")
+                continue
             other = mean(groups[(task, baseline)], "mean_reward")
             parts.append(f"{verdict(score, other)} {baseline} ({score:.1f} vs {other:.1f}, {relative(score, other):+.1%})")
         ppo_score = mean(groups[(task, "PPO (P+F)")], "mean_reward")
@@ -481,10 +490,9 @@ def plot_single_agent_curves(task: str, results: list[dict[str, Any]], path: Pat
     for model in SINGLE_MODELS:
         if model == "PPO (P)":
             continue
-        curves = [
-            result["curves"]["PPO (P)" if model == "PPO (P+F)" else model] for result in results if result["task"] == task
-        ]
-        length = min(len(curve) for curve in curves)
+        key = "PPO (P)" if model == "PPO (P+F)" else model
+        curves = [result["curves"][key] for result in results if result["task"] == task and key in result["curves"]]
+        length = min((len(curve) for curve in curves), default=0)
         if length == 0:
             continue
         steps = [point["timesteps"] for point in curves[0][:length]]
@@ -530,6 +538,7 @@ def main() -> None:
             targets=TARGETS,
             episodes=profile["episodes"],
             curve_every=curve_every,
+            tempo=profile["tempo_tasks"] is None or task in profile["tempo_tasks"],
         )
         for task, (p, f) in budgets.items()
         for seed in seeds
