@@ -373,7 +373,8 @@ def single_agent_tables(
     lines = [
         "### Scores (Table 4 analogue)",
         "",
-        "Deterministic evaluation; mean +- std over seeds of each model's mean return, (deterministic skip ratio).",
+        "Deterministic evaluation; mean +- std over seeds of each model's mean return, (deterministic skip ratio); "
+        "`-`: not run in this profile (the quick profile runs TempoDQN on CartPole and Acrobot only).",
         "",
         "| task | P + F | " + " | ".join(SINGLE_MODELS) + " |",
         "|---|---|" + "---|" * len(SINGLE_MODELS),
@@ -635,7 +636,8 @@ def main() -> None:
     )
     md_path, _ = write_results(name, markdown, raw)
     if args.profile == "quick" and args.name is None and args.scale == 1.0:
-        summary = single_agent_tables(rows, throughput, budgets)[: 6 + len(budgets)]
+        tables = single_agent_tables(rows, throughput, budgets)
+        summary = tables[: tables.index("### Inferences, FLOPs and time (Tables 6 and 7 analogues)")]
         update_readme(
             "suite_quick", "\n".join([*summary, "", f"Full results: [{md_path.name}](benchmarks/results/{md_path.name})"])
         )
