@@ -1,7 +1,9 @@
 # LazyMAPPO hyperparameters (python -m sb3_lazyact.zoo train --algo lazy_mappo --env ENV_ID), in rl-zoo's
 # format. rl-zoo cannot train multi-agent envs, so sb3_lazyact.zoo trains these itself with rl-zoo's flags and
 # log layout. Env ids: a module with parallel_env (mpe2 or PettingZoo), e.g. simple_spread_v3.
-# The paper's multi-agent targets are 0.2 and 0.4: this file uses 0.4; for 0.2 add
+# Rollout, optimiser and multiplier settings as in benchmarks/mappo_benchmark.py (which also biases the
+# initial skip head to k = 0). The paper's multi-agent targets are 0.2 and 0.4:
+# this file uses 0.4; for 0.2 add
 #   -params target_skip_ratio:0.2
 
 simple_spread_v3:
@@ -13,7 +15,7 @@ simple_spread_v3:
   n_timesteps: !!float 2e6
   policy: 'MlpPolicy'
   n_steps: 100
-  batch_size: 600
+  batch_size: 800
   n_epochs: 5
   learning_rate: !!float 7e-4
   gamma: 0.99
@@ -22,5 +24,5 @@ simple_spread_v3:
   normalize_value: True
   max_skip: 2
   target_skip_ratio: 0.4
-  alpha_lr: 0.5
+  alpha_lr: 0.2
   alpha_update_interval: 100
