@@ -24,6 +24,7 @@ Writes ``results/suite_<profile>.md`` / ``.json`` and PNGs; ``--profile quick`` 
 """
 
 import argparse
+import json
 import multiprocessing
 import tempfile
 import time
@@ -327,12 +328,23 @@ def job_cost(job: dict[str, Any]) -> float:
     return (job["pretrain"] + job["finetune"]) * COST_PER_STEP.get(job["task"], 5e-3) + tempo
 
 
+def job_key(job: dict[str, Any]) -> str:
+    """:return: A file name that identifies a job and its settings"""
+    if job["kind"] == "multi":
+        return f"multi_N{job['agents']}_seed{job['seed']}_{job['timesteps']}"
+    tempo = "_tempo" if job["tempo"] else ""
+    return f"{job['task'].replace('/', '_')}_seed{job['seed']}_{job['pretrain']}_{job['finetune']}{tempo}"
+
+
 def run_job(job: dict[str, Any]) -> dict[str, Any]:
-    """Run one unit of work (a single-agent task and seed, or a multi-agent seed)."""
+    """Run one unit of work (a single-agent task and seed, or a multi-agent seed); ``job_seconds`` is its wall time."""
+    start = time.perf_counter()
     if job["kind"] == "single":
-        return run_single_agent(job)
-    result = mappo_benchmark.run_seed(job)
-    return dict(kind="multi", agents=job["agents"], seed=job["seed"], **result)
+        result = run_single_agent(job)
+    else:
+        result = dict(kind="multi", agents=job["agents"], seed=job["seed"], **mappo_benchmark.run_seed(job))
+    result["job_seconds"] = time.perf_counter() - start
+    return result
 
 
 # ---------------------------------------------------------------------------------------------------- reporting
@@ -519,6 +531,7 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=1.0, help="factor on every budget (smoke runs)")
     parser.add_argument("--no-mappo", action="store_true", help="leave out the multi-agent part")
     parser.add_argument("--name", default=None, help="base name of the result files (default suite_<profile>)")
+    parser.add_argument("--report-only", action="store_true", help="only rewrite the report from the cached jobs")
     args = parser.parse_args()
     profile = PROFILES[args.profile]
     name = args.name or f"suite_{args.profile}"
@@ -558,15 +571,24 @@ def main() -> None:
                     overrides={},
                 )
             )
-    # longest first, so that the processes finish together
+    # longest first, so that the processes finish together; every finished job is kept in a cache folder, so that
+    # a rerun (same command) skips the jobs already done (and --report-only rewrites the report from the cache)
     order = sorted(range(len(jobs)), key=lambda index: -job_cost(jobs[index]))
+    cache = RESULTS_DIR / f".cache_{name}"
+    cache.mkdir(parents=True, exist_ok=True)
+    cached = {index: cache / f"{job_key(jobs[index])}.json" for index in order}
+    todo = [index for index in order if not cached[index].is_file()]
+    if args.report_only and todo:
+        raise SystemExit(f"--report-only: {len(todo)} jobs have no cached result in {cache}")
     start = time.perf_counter()
-    if args.jobs > 1:
+    if todo and args.jobs > 1:
         with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
-            ordered = pool.map(run_job, [jobs[index] for index in order], chunksize=1)
-        results = [result for _, result in sorted(zip(order, ordered, strict=True))]
+            for index, result in zip(todo, pool.imap(run_job, [jobs[i] for i in todo], chunksize=1), strict=True):
+                cached[index].write_text(json.dumps(result, default=float))
     else:
-        results = [run_job(job) for job in jobs]
+        for index in todo:
+            cached[index].write_text(json.dumps(run_job(jobs[index]), default=float))
+    results = [json.loads(cached[index].read_text()) for index in range(len(jobs))]
     wall_seconds = time.perf_counter() - start
 
     single = [result for result in results if result["kind"] == "single"]
@@ -577,7 +599,9 @@ def main() -> None:
     lines = [
         f"# Benchmark suite, profile `{args.profile}`",
         "",
-        f"Seeds {seeds}; {len(jobs)} jobs in {args.jobs} processes, {wall_seconds / 60:.0f} min wall; max_skip {MAX_SKIP}; "
+        f"Seeds {seeds}; {len(jobs)} jobs in {args.jobs} processes, {wall_seconds / 60:.0f} min wall for the "
+        f"{len(todo)} jobs run by this invocation (the others from its cache), "
+        f"{sum(r['job_seconds'] for r in results) / 60:.0f} min summed over all jobs; max_skip {MAX_SKIP}; "
         f"{profile['episodes']} deterministic evaluation episodes per model and seed (seeded resets). Budgets in primitive "
         "steps: P pre-training, F fine-tuning (PPO (P+F) trains the same PPO F steps more; TempoDQN trains P + F).",
         "",
