@@ -221,3 +221,43 @@ class PIDLagrangianCallback(LagrangianCallback):
         self.previous_error = error
         self.alpha = max(0.0, self.kp * error + self.integral + self.kd * derivative)
         return self.alpha
+
+
+def make_lagrangian_callback(
+    target_skip_ratio: float,
+    max_skip: int,
+    alpha_lr: float,
+    update_interval: int,
+    initial_alpha: float = 0.0,
+    alpha_kp: float = 0.0,
+    alpha_kd: float = 0.0,
+) -> LagrangianCallback:
+    """
+    Build the multiplier an algorithm uses from its constructor arguments: a :class:`PIDLagrangianCallback`
+    (integral gain ``alpha_lr``) when ``alpha_kp`` or ``alpha_kd`` is non-zero, else a :class:`LagrangianCallback`.
+
+    :param target_skip_ratio: eps, checked against the ceiling ``max_skip / (max_skip + 1)``
+    :param max_skip: Largest skip length K
+    :param alpha_lr: Step size (integral gain) of the multiplier
+    :param update_interval: Gradient steps between two adjustments
+    :param initial_alpha: Starting value of alpha
+    :param alpha_kp: Proportional gain of the PID variant
+    :param alpha_kd: Derivative gain of the PID variant
+    :return: The callback
+    """
+    target_skip_ratio = check_target_skip_ratio(target_skip_ratio, max_skip)
+    if alpha_kp or alpha_kd:
+        return PIDLagrangianCallback(
+            target_skip_ratio=target_skip_ratio,
+            kp=alpha_kp,
+            ki=alpha_lr,
+            kd=alpha_kd,
+            update_interval=update_interval,
+            initial_alpha=initial_alpha,
+        )
+    return LagrangianCallback(
+        target_skip_ratio=target_skip_ratio,
+        alpha_lr=alpha_lr,
+        update_interval=update_interval,
+        initial_alpha=initial_alpha,
+    )

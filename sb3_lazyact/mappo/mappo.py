@@ -15,12 +15,19 @@ from stable_baselines3.common.utils import explained_variance, safe_mean
 from torch.nn import functional as F
 
 from sb3_lazyact.common.lagrangian import (
-    LagrangianCallback,
-    PIDLagrangianCallback,
     check_target_skip_ratio,
+    make_lagrangian_callback,
     skip_ratio,
 )
 from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
+from sb3_lazyact.common.validation import (
+    COST_HORIZONS,
+    COST_TYPES,
+    TRAINABLE_CHOICES,
+    check_choice,
+    check_int_at_least,
+    check_positive_float,
+)
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
 from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
@@ -28,9 +35,6 @@ from sb3_lazyact.mappo.vec_env import ParallelEnvPool
 
 SelfLazyMAPPO = TypeVar("SelfLazyMAPPO", bound="LazyMAPPO")
 
-COST_HORIZONS = ("myopic", "discounted")
-COST_TYPES = ("ratio", "constant")
-TRAINABLE_CHOICES = ("all", "heads")
 # Arguments a fine-tuned model takes over from the MAPPO it starts from (from_mappo), unless overridden
 INHERITED_ARGUMENTS = (
     "n_envs",
@@ -186,18 +190,12 @@ class LazyMAPPO:
         self.max_skip = check_max_skip(max_skip)
         self.gamma = check_gamma(gamma)
         check_target_skip_ratio(target_skip_ratio, self.max_skip)
-        if cost_horizon not in COST_HORIZONS:
-            raise ValueError(f"cost_horizon must be one of {COST_HORIZONS}, got {cost_horizon!r}")
-        if cost_type not in COST_TYPES:
-            raise ValueError(f"cost_type must be one of {COST_TYPES}, got {cost_type!r}")
-        if isinstance(skip_lr_scale, bool) or not isinstance(skip_lr_scale, (int, float)) or not skip_lr_scale > 0:
-            raise ValueError(f"skip_lr_scale must be a float > 0, got {skip_lr_scale!r}")
-        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
-            raise ValueError(f"n_steps must be an int >= 1 (primitive steps per env per rollout), got {n_steps!r}")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 2:
-            raise ValueError(f"batch_size must be an int > 1, got {batch_size!r}")
-        if trainable not in TRAINABLE_CHOICES:
-            raise ValueError(f"trainable must be one of {TRAINABLE_CHOICES}, got {trainable!r}")
+        self.cost_horizon = check_choice("cost_horizon", cost_horizon, COST_HORIZONS)
+        self.cost_type = check_choice("cost_type", cost_type, COST_TYPES)
+        self.skip_lr_scale = check_positive_float("skip_lr_scale", skip_lr_scale)
+        check_int_at_least("n_steps", n_steps, 1, "primitive steps per env per rollout")
+        check_int_at_least("batch_size", batch_size, 2)
+        self.trainable = check_choice("trainable", trainable, TRAINABLE_CHOICES)
         if isinstance(policy, str):
             if policy != "MlpPolicy":
                 raise ValueError(f"policy must be 'MlpPolicy' or a LazyMAPPOPolicy class, got {policy!r}")
@@ -239,11 +237,7 @@ class LazyMAPPO:
             seed=seed,
         )
         self.policy_class = policy_class
-        self.trainable = trainable
         self.n_envs = n_envs
-        self.cost_horizon = cost_horizon
-        self.cost_type = cost_type
-        self.skip_lr_scale = float(skip_lr_scale)
         self.learning_rate = learning_rate
         self.n_steps = n_steps
         self.batch_size = batch_size
@@ -290,23 +284,15 @@ class LazyMAPPO:
             lr=learning_rate,
             eps=1e-5,
         )
-        self.lagrangian_callback: LagrangianCallback
-        if alpha_kp or alpha_kd:
-            self.lagrangian_callback = PIDLagrangianCallback(
-                target_skip_ratio=float(target_skip_ratio),
-                kp=alpha_kp,
-                ki=alpha_lr,
-                kd=alpha_kd,
-                update_interval=alpha_update_interval,
-                initial_alpha=initial_alpha,
-            )
-        else:
-            self.lagrangian_callback = LagrangianCallback(
-                target_skip_ratio=float(target_skip_ratio),
-                alpha_lr=alpha_lr,
-                update_interval=alpha_update_interval,
-                initial_alpha=initial_alpha,
-            )
+        self.lagrangian_callback = make_lagrangian_callback(
+            target_skip_ratio,
+            self.max_skip,
+            alpha_lr=alpha_lr,
+            update_interval=alpha_update_interval,
+            initial_alpha=initial_alpha,
+            alpha_kp=alpha_kp,
+            alpha_kd=alpha_kd,
+        )
         self.value_normalizer = RunningMeanStd(shape=())
         self.rollout_buffer = MAPPODecisionBuffer(self.gamma, gae_lambda, self.device)
         self.num_timesteps = 0

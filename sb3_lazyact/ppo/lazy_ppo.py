@@ -27,12 +27,20 @@ from torch.nn import functional as F
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
 from sb3_lazyact.common.lagrangian import (
     LagrangianCallback,
-    PIDLagrangianCallback,
     check_target_skip_ratio,
+    make_lagrangian_callback,
     skip_ratio,
 )
 from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
+from sb3_lazyact.common.validation import (
+    COST_HORIZONS,
+    COST_TYPES,
+    TRAINABLE_CHOICES,
+    check_choice,
+    check_int_at_least,
+    check_positive_float,
+)
 from sb3_lazyact.common.wrappers import (
     LAZYACT_INFO_KEY,
     LazyActWrapper,
@@ -44,9 +52,6 @@ from sb3_lazyact.ppo.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
 
 SelfLazyPPO = TypeVar("SelfLazyPPO", bound="LazyPPO")
 
-COST_TYPES = ("ratio", "constant")
-COST_HORIZONS = ("myopic", "discounted")
-TRAINABLE_CHOICES = ("all", "heads")
 _PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
     ActorCriticPolicy: "MlpPolicy",
     ActorCriticCnnPolicy: "CnnPolicy",
@@ -172,47 +177,29 @@ class LazyPPO(OnPolicyAlgorithm):
     ) -> None:
         self.max_skip = check_max_skip(max_skip)
         gamma = check_gamma(gamma)
-        if cost_type not in COST_TYPES:
-            raise ValueError(f"cost_type must be one of {COST_TYPES}, got {cost_type!r}")
-        if cost_horizon not in COST_HORIZONS:
-            raise ValueError(f"cost_horizon must be one of {COST_HORIZONS}, got {cost_horizon!r}")
-        if trainable not in TRAINABLE_CHOICES:
-            raise ValueError(f"trainable must be one of {TRAINABLE_CHOICES}, got {trainable!r}")
+        self.cost_type = check_choice("cost_type", cost_type, COST_TYPES)
+        self.cost_horizon = check_choice("cost_horizon", cost_horizon, COST_HORIZONS)
+        self.trainable = check_choice("trainable", trainable, TRAINABLE_CHOICES)
         if lagrangian_callback is None:
-            check_target_skip_ratio(target_skip_ratio, self.max_skip)
-            if alpha_kp or alpha_kd:
-                lagrangian_callback = PIDLagrangianCallback(
-                    target_skip_ratio=target_skip_ratio,
-                    kp=alpha_kp,
-                    ki=alpha_lr,
-                    kd=alpha_kd,
-                    update_interval=alpha_update_interval,
-                    initial_alpha=initial_alpha,
-                )
-            else:
-                lagrangian_callback = LagrangianCallback(
-                    target_skip_ratio=target_skip_ratio,
-                    alpha_lr=alpha_lr,
-                    update_interval=alpha_update_interval,
-                    initial_alpha=initial_alpha,
-                )
+            lagrangian_callback = make_lagrangian_callback(
+                target_skip_ratio,
+                self.max_skip,
+                alpha_lr=alpha_lr,
+                update_interval=alpha_update_interval,
+                initial_alpha=initial_alpha,
+                alpha_kp=alpha_kp,
+                alpha_kd=alpha_kd,
+            )
         elif not isinstance(lagrangian_callback, LagrangianCallback):
             raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
         else:
             check_target_skip_ratio(lagrangian_callback.target_skip_ratio, self.max_skip)
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 2:
-            raise ValueError(f"batch_size must be an int > 1, got {batch_size!r}")
-        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
-            raise ValueError(f"n_steps must be an int >= 1 (decisions per env per rollout), got {n_steps!r}")
+        check_int_at_least("batch_size", batch_size, 2)
+        check_int_at_least("n_steps", n_steps, 1, "decisions per env per rollout")
         self.lagrangian_callback = lagrangian_callback
-        self.cost_type = cost_type
-        self.cost_horizon = cost_horizon
-        self.trainable = trainable
         self.skip_ent_coef = skip_ent_coef
         self.factored_policy_loss = factored_policy_loss
-        if isinstance(skip_lr_scale, bool) or not isinstance(skip_lr_scale, (int, float)) or not skip_lr_scale > 0:
-            raise ValueError(f"skip_lr_scale must be a float > 0, got {skip_lr_scale!r}")
-        self.skip_lr_scale = float(skip_lr_scale)
+        self.skip_lr_scale = check_positive_float("skip_lr_scale", skip_lr_scale)
         self.cost_vf_coef = cost_vf_coef
         self._n_gradient_steps = 0
         self._num_decisions = 0
