@@ -6,7 +6,7 @@ from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecFrameStack, VecNormalize
 
 from sb3_lazyact import LagrangianCallback, LazyActWrapper, LazyPPO, make_lazy_env, make_lazy_vec_env
 
@@ -237,6 +237,19 @@ def test_vec_env_with_another_max_skip_or_gamma():
         LazyPPO("MlpPolicy", env, max_skip=3, gamma=0.9)
     with pytest.raises(ValueError, match="max_skip mismatch"):
         LazyPPO("MlpPolicy", LazyActWrapper(gym.make("CartPole-v1"), max_skip=2), max_skip=3)
+
+
+def test_reward_normalisation_and_vec_frame_stack_are_rejected():
+    env = make_lazy_vec_env("CartPole-v1", n_envs=2, max_skip=3)
+    with pytest.raises(ValueError, match=r"VecNormalize\(norm_reward=True\).*norm_reward=False"):
+        LazyPPO("MlpPolicy", VecNormalize(env), max_skip=3)
+    with pytest.raises(ValueError, match=r"VecFrameStack.*frame_stack=4"):
+        LazyPPO("MlpPolicy", VecFrameStack(env, n_stack=2), max_skip=3)
+    model = LazyPPO("MlpPolicy", VecNormalize(env, norm_reward=False), max_skip=3, n_steps=8, batch_size=16)
+    model.learn(64)
+    assert model.num_timesteps >= 64
+    with pytest.raises(ValueError, match=r"VecNormalize\(norm_reward=True\)"):
+        model.set_env(VecNormalize(make_lazy_vec_env("CartPole-v1", n_envs=2, max_skip=3)))
 
 
 def test_loading_a_plain_ppo_points_at_from_ppo(tmp_path):

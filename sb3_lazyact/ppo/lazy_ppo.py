@@ -21,7 +21,7 @@ from stable_baselines3.common.policies import (
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, explained_variance, obs_as_tensor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack, VecNormalize, unwrap_vec_wrapper
 from torch.nn import functional as F
 
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
@@ -278,8 +278,23 @@ class LazyPPO(OnPolicyAlgorithm):
         :param env: The VecEnv
         :param max_skip: Expected K
         :param gamma: Expected discount inside a decision
-        :raises ValueError: naming the mismatch and how to build the right env
+        :raises ValueError: naming the mismatch and how to build the right env; also for a ``VecNormalize`` that
+            normalises rewards (its running return uses one scalar gamma per decision, wrong when a decision spans
+            several primitive steps) and a ``VecFrameStack`` (it would stack decisions, not frames)
         """
+        normalizer = unwrap_vec_wrapper(env, VecNormalize)
+        if isinstance(normalizer, VecNormalize) and normalizer.norm_reward:
+            raise ValueError(
+                "env is wrapped in VecNormalize(norm_reward=True), which discounts its running return with one gamma "
+                "per decision; LazyAct decisions span 1..max_skip+1 primitive steps, so rewards would be scaled wrongly. "
+                "Use VecNormalize(venv, norm_obs=True, norm_reward=False)"
+            )
+        if unwrap_vec_wrapper(env, VecFrameStack) is not None:
+            raise ValueError(
+                "env is wrapped in VecFrameStack, which would stack decisions, not frames: LazyAct repeats actions "
+                "inside each env. Stack frames per primitive step inside the wrapper instead: "
+                "make_lazy_vec_env(env_id, ..., frame_stack=4)"
+            )
         wrapped = env.env_is_wrapped(LazyActWrapper)
         if not all(wrapped):
             raise ValueError(
