@@ -522,6 +522,17 @@ def plot_single_agent_curves(task: str, results: list[dict[str, Any]], path: Pat
     plt.close(figure)
 
 
+def task_coverage(tasks: list[str], profile_tasks: list[str]) -> list[str]:
+    """:return: Report lines that name the profile's single-agent tasks left out (``--tasks``), if any"""
+    left_out = [task for task in profile_tasks if task not in tasks]
+    if not left_out:
+        return []
+    return [
+        "",
+        f"**Partial report:** single-agent tasks {tasks} only; the profile's {left_out} were left out (`--tasks`).",
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--profile", choices=list(PROFILES), default="quick")
@@ -604,6 +615,7 @@ def main() -> None:
         f"{sum(r['job_seconds'] for r in results) / 60:.0f} min summed over all jobs; max_skip {MAX_SKIP}; "
         f"{profile['episodes']} deterministic evaluation episodes per model and seed (seeded resets). Budgets in primitive "
         "steps: P pre-training, F fine-tuning (PPO (P+F) trains the same PPO F steps more; TempoDQN trains P + F).",
+        *task_coverage(list(budgets), list(profile["budgets"])),
         "",
         "## Single-agent",
         "",
@@ -662,8 +674,18 @@ def main() -> None:
     if args.profile == "quick" and args.name is None and args.scale == 1.0:
         tables = single_agent_tables(rows, throughput, budgets)
         summary = tables[: tables.index("### Inferences, FLOPs and time (Tables 6 and 7 analogues)")]
+        coverage = task_coverage(list(budgets), list(profile["budgets"]))
         update_readme(
-            "suite_quick", "\n".join([*summary, "", f"Full results: [{md_path.name}](benchmarks/results/{md_path.name})"])
+            "suite_quick",
+            "\n".join(
+                [
+                    *coverage[1:],
+                    *([""] if coverage else []),
+                    *summary,
+                    "",
+                    f"Full results: [{md_path.name}](benchmarks/results/{md_path.name})",
+                ]
+            ),
         )
     print(f"wrote {md_path}")
 
