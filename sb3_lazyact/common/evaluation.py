@@ -1,5 +1,6 @@
 """Deployment of a lazy policy: an action-queue runner and inference / FLOPs / time accounting."""
 
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -344,9 +345,11 @@ def evaluate_lazy_policy(
     """
     if isinstance(n_eval_episodes, bool) or not isinstance(n_eval_episodes, int) or n_eval_episodes < 1:
         raise ValueError(f"n_eval_episodes must be an int >= 1, got {n_eval_episodes!r}")
-    from sb3_lazyact.mappo import LazyMAPPO, evaluate_lazy_mappo
+    # a LazyMAPPO exists only once its module (which needs PettingZoo) is imported: no import here otherwise
+    mappo_module = sys.modules.get("sb3_lazyact.mappo.mappo")
+    if mappo_module is not None and isinstance(model, mappo_module.LazyMAPPO):
+        from sb3_lazyact.mappo.evaluation import evaluate_lazy_mappo
 
-    if isinstance(model, LazyMAPPO):
         if not callable(env) or isinstance(env, (gym.Env, VecEnv)):
             raise TypeError(
                 f"env must be a function returning a new PettingZoo ParallelEnv for a LazyMAPPO model, got {env!r}"
