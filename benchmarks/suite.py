@@ -527,10 +527,7 @@ def task_coverage(tasks: list[str], profile_tasks: list[str]) -> list[str]:
     left_out = [task for task in profile_tasks if task not in tasks]
     if not left_out:
         return []
-    return [
-        "",
-        f"**Partial report:** single-agent tasks {tasks} only; the profile's {left_out} were left out (`--tasks`).",
-    ]
+    return [f"**Partial report:** single-agent tasks {tasks} only; the profile's {left_out} were left out (`--tasks`).", ""]
 
 
 def main() -> None:
@@ -615,8 +612,8 @@ def main() -> None:
         f"{sum(r['job_seconds'] for r in results) / 60:.0f} min summed over all jobs; max_skip {MAX_SKIP}; "
         f"{profile['episodes']} deterministic evaluation episodes per model and seed (seeded resets). Budgets in primitive "
         "steps: P pre-training, F fine-tuning (PPO (P+F) trains the same PPO F steps more; TempoDQN trains P + F).",
-        *task_coverage(list(budgets), list(profile["budgets"])),
         "",
+        *task_coverage(list(budgets), list(profile["budgets"])),
         "## Single-agent",
         "",
         *single_agent_tables(rows, throughput, budgets),
@@ -675,18 +672,8 @@ def main() -> None:
         tables = single_agent_tables(rows, throughput, budgets)
         summary = tables[: tables.index("### Inferences, FLOPs and time (Tables 6 and 7 analogues)")]
         coverage = task_coverage(list(budgets), list(profile["budgets"]))
-        update_readme(
-            "suite_quick",
-            "\n".join(
-                [
-                    *coverage[1:],
-                    *([""] if coverage else []),
-                    *summary,
-                    "",
-                    f"Full results: [{md_path.name}](benchmarks/results/{md_path.name})",
-                ]
-            ),
-        )
+        link = f"Full results: [{md_path.name}](benchmarks/results/{md_path.name})"
+        update_readme("suite_quick", "\n".join([*coverage, *summary, "", link]))
     print(f"wrote {md_path}")
 
 

@@ -19,6 +19,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from sb3_lazyact.common.deploy import deterministic_actor, quantize_acting_policy
 from sb3_lazyact.common.distributions import split_composite_space
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
+from sb3_lazyact.common.validation import check_int_at_least
 from sb3_lazyact.common.wrappers import LazyActWrapper, composite_action_space, decode_inner_action
 
 LAZY_ACTING_ATTRIBUTES = ("max_skip", "inner_action_space", "observation_space", "action_space", "obs_to_tensor", "_predict")
@@ -90,8 +91,7 @@ class LazyRunner:
         acting_policy: ActorCriticPolicy | None = None,
         use_actor_module: bool = True,
     ) -> None:
-        if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
-            raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+        check_int_at_least("n_envs", n_envs, 1)
         self.policy = _policy_of(model)
         self.acting_policy = acting_policy if acting_policy is not None else self.policy
         self.is_lazy = is_lazy_acting(self.policy)
@@ -343,8 +343,7 @@ def evaluate_lazy_policy(
         ``flops`` (both of the float model), ``inference_seconds``, ``torch_threads``, ``quantized``,
         ``acting_path`` (and ``episode_rewards``, ``episode_lengths``)
     """
-    if isinstance(n_eval_episodes, bool) or not isinstance(n_eval_episodes, int) or n_eval_episodes < 1:
-        raise ValueError(f"n_eval_episodes must be an int >= 1, got {n_eval_episodes!r}")
+    check_int_at_least("n_eval_episodes", n_eval_episodes, 1)
     # a LazyMAPPO exists only once its module (which needs PettingZoo) is imported: no import here otherwise
     mappo_module = sys.modules.get("sb3_lazyact.mappo.mappo")
     if mappo_module is not None and isinstance(model, mappo_module.LazyMAPPO):

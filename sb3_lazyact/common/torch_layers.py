@@ -6,6 +6,8 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from sb3_lazyact.common.validation import check_int_at_least
+
 
 class MinAtarCNN(BaseFeaturesExtractor):
     """
@@ -39,8 +41,7 @@ class MinAtarCNN(BaseFeaturesExtractor):
                 f"MinAtarCNN needs a 3-d Box observation space (H, W, C), got observation_space={observation_space}"
             )
         for name, value in (("features_dim", features_dim), ("n_filters", n_filters)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+            check_int_at_least(name, value, 1)
         super().__init__(observation_space, features_dim)
         self.channels_last = channels_last
         if channels_last:

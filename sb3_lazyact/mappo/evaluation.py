@@ -11,6 +11,7 @@ from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_lazyact.common.lagrangian import skip_ratio
+from sb3_lazyact.common.validation import check_int_at_least
 from sb3_lazyact.common.wrappers import decode_inner_action
 from sb3_lazyact.mappo.mappo import LazyMAPPO
 from sb3_lazyact.mappo.vec_env import ParallelEnvPool
@@ -62,8 +63,7 @@ def evaluate_lazy_mappo(
         ``flops`` (actor only), ``inference_seconds`` (around the actor forward only), ``torch_threads``,
         ``quantized`` (always False) and ``acting_path`` (``"actor"``)
     """
-    if isinstance(n_eval_episodes, bool) or not isinstance(n_eval_episodes, int) or n_eval_episodes < 1:
-        raise ValueError(f"n_eval_episodes must be an int >= 1, got {n_eval_episodes!r}")
+    check_int_at_least("n_eval_episodes", n_eval_episodes, 1)
     pool = ParallelEnvPool(env_fn, 1)
     if pool.obs_dim != model.env.obs_dim or pool.action_space != model.env.action_space:
         raise ValueError(

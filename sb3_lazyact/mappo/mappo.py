@@ -15,7 +15,6 @@ from stable_baselines3.common.utils import explained_variance, safe_mean
 from torch.nn import functional as F
 
 from sb3_lazyact.common.lagrangian import (
-    check_target_skip_ratio,
     make_lagrangian_callback,
     skip_ratio,
 )
@@ -189,7 +188,15 @@ class LazyMAPPO:
     ) -> None:
         self.max_skip = check_max_skip(max_skip)
         self.gamma = check_gamma(gamma)
-        check_target_skip_ratio(target_skip_ratio, self.max_skip)
+        self.lagrangian_callback = make_lagrangian_callback(
+            target_skip_ratio,
+            self.max_skip,
+            alpha_lr=alpha_lr,
+            update_interval=alpha_update_interval,
+            initial_alpha=initial_alpha,
+            alpha_kp=alpha_kp,
+            alpha_kd=alpha_kd,
+        )
         self.cost_horizon = check_choice("cost_horizon", cost_horizon, COST_HORIZONS)
         self.cost_type = check_choice("cost_type", cost_type, COST_TYPES)
         self.skip_lr_scale = check_positive_float("skip_lr_scale", skip_lr_scale)
@@ -283,15 +290,6 @@ class LazyMAPPO:
             ],
             lr=learning_rate,
             eps=1e-5,
-        )
-        self.lagrangian_callback = make_lagrangian_callback(
-            target_skip_ratio,
-            self.max_skip,
-            alpha_lr=alpha_lr,
-            update_interval=alpha_update_interval,
-            initial_alpha=initial_alpha,
-            alpha_kp=alpha_kp,
-            alpha_kd=alpha_kd,
         )
         self.value_normalizer = RunningMeanStd(shape=())
         self.rollout_buffer = MAPPODecisionBuffer(self.gamma, gae_lambda, self.device)

@@ -7,6 +7,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.env import AECEnv, ParallelEnv
 
+from sb3_lazyact.common.validation import check_int_at_least
+
 ACTION_MASK_KEY = "action_mask"
 
 
@@ -79,8 +81,7 @@ class ParallelEnvPool:
     """
 
     def __init__(self, env_fn: Callable[[], Any], n_envs: int) -> None:
-        if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
-            raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+        check_int_at_least("n_envs", n_envs, 1)
         self.envs: list[ParallelEnv] = [check_parallel_env(env_fn()) for _ in range(n_envs)]
         first = self.envs[0]
         self.possible_agents: list[str] = list(first.possible_agents)
