@@ -102,7 +102,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     """
     Train and evaluate every model of one seed.
 
-    :param job: ``seed``, ``agents``, ``targets``, ``timesteps``, ``curve_every``, ``overrides``
+    :param job: ``seed``, ``agents``, ``targets``, ``timesteps``, ``curve_every``, ``overrides`` and optionally
+        ``scratch`` (default True: also train a LazyMAPPO from scratch per target, beside the fine-tuned one)
     :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
     """
     th.set_num_threads(1)
@@ -130,15 +131,16 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     finish("MAPPO", 0.0, mappo, mappo_curve, time.perf_counter() - start)
     grid = None
     for target in job["targets"]:
-        start = time.perf_counter()
-        scratch = LazyMAPPO("MlpPolicy", env_fn, target_skip_ratio=target, seed=seed, **kwargs, **LAZY_KWARGS)
-        finish(
-            "LazyMAPPO scratch",
-            target,
-            scratch,
-            train_with_curve(scratch, timesteps, curve_every),
-            time.perf_counter() - start,
-        )
+        if job.get("scratch", True):
+            start = time.perf_counter()
+            scratch = LazyMAPPO("MlpPolicy", env_fn, target_skip_ratio=target, seed=seed, **kwargs, **LAZY_KWARGS)
+            finish(
+                "LazyMAPPO scratch",
+                target,
+                scratch,
+                train_with_curve(scratch, timesteps, curve_every),
+                time.perf_counter() - start,
+            )
         start = time.perf_counter()
         tuned = LazyMAPPO.from_mappo(
             str(snapshot),

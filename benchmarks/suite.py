@@ -14,8 +14,12 @@ inference seconds, which give the Tables 6 and 7 analogues (LazyPPO / PPO (P+F),
 throughput is LazyPPO's primitive steps per second over PPO's during the same F steps of the same process.
 Curves (Figs 3-8 analogues): training episode return, skip ratio and alpha against primitive steps, per task.
 
-Multi-agent (Table 5 analogue): ``benchmarks.mappo_benchmark`` (MAPPO against LazyMAPPO at eps 0.2 and 0.4, from
-scratch and fine-tuned, same budget) on simple_spread_v3 with 3 and with 5 agents, plus its decision grid (Fig 9).
+Multi-agent (Table 5 analogue): ``benchmarks.mappo_benchmark`` (MAPPO against LazyMAPPO at eps 0.2 and 0.4,
+fine-tuned from MAPPO's half-budget snapshot, same budget; the paper profile also trains LazyMAPPO from scratch) on
+simple_spread_v3 with 3 and with 5 agents, plus its decision grid (Fig 9).
+
+TempoDQN is trained with fused Adam (``optimizer_kwargs=dict(fused=True)``, the same update as SB3's default Adam
+in one kernel), about 20 % faster per step on CPU.
 
     python -m benchmarks.suite --profile quick --jobs 2    # about 45 minutes on 2 cores
     python -m benchmarks.suite --profile paper --jobs 16   # bigger machines: longer budgets, the six Atari games
@@ -145,17 +149,22 @@ PROFILES: dict[str, dict[str, Any]] = {
         seeds=[0, 1, 2],
         episodes=10,
         # task: (P, F), primitive steps
+        # CartPole's PPO reaches 500 within 50k steps, so its P is halved (which also shortens its TempoDQN run)
         budgets={
-            "CartPole-v1": (100_000, 100_000),
+            "CartPole-v1": (50_000, 100_000),
             "Acrobot-v1": (100_000, 100_000),
             "LunarLander-v3": (250_000, 100_000),
             "MinAtar/Breakout-v1": (250_000, 100_000),
         },
-        # TempoDQN trains at about 2 ms per primitive step here (a gradient step per 4 steps on two Q-networks), so
-        # the quick profile runs it on the two shortest tasks only; the paper profile on all
+        # TempoDQN trains at 2-3 ms per primitive step here (rl-zoo's DQN settings make 0.25-0.5 gradient steps per
+        # primitive step, on two Q-networks), so the quick profile runs it on the two shortest tasks only
         tempo_tasks=["CartPole-v1", "Acrobot-v1"],
-        curve_every=20_000,
-        mappo=[dict(agents=3, seeds=[0, 1, 2], timesteps=150_000), dict(agents=5, seeds=[0], timesteps=150_000)],
+        curve_every=10_000,
+        # fine-tuned LazyMAPPO only (the from-scratch variant doubles the multi-agent time; the paper profile has it)
+        mappo=[
+            dict(agents=3, seeds=[0, 1, 2], timesteps=150_000, scratch=False),
+            dict(agents=5, seeds=[0], timesteps=100_000, scratch=False),
+        ],
     ),
     "paper": dict(
         seeds=[0, 1, 2],
@@ -169,7 +178,10 @@ PROFILES: dict[str, dict[str, Any]] = {
         },
         tempo_tasks=None,  # all
         curve_every=100_000,
-        mappo=[dict(agents=3, seeds=[0, 1, 2], timesteps=2_000_000), dict(agents=5, seeds=[0, 1, 2], timesteps=2_000_000)],
+        mappo=[
+            dict(agents=3, seeds=[0, 1, 2], timesteps=2_000_000, scratch=True),
+            dict(agents=5, seeds=[0, 1, 2], timesteps=2_000_000, scratch=True),
+        ],
     ),
 }
 
@@ -268,16 +280,25 @@ def run_single_agent(job: dict[str, Any]) -> dict[str, Any]:
     config = TASKS[task]
     rows, curves, seconds = [], {}, {}
 
-    def add(name: str, target: float | None, model: Any, curve: CurveCallback) -> None:
+    def add(name: str, target: float | None, model: Any, curve: CurveCallback, train_seconds: float) -> None:
+        start = time.perf_counter()
         result = evaluate(model, task, seed, job["episodes"])
-        rows.append(dict(task=task, seed=seed, model=name, target=target, alpha=float(getattr(model, "alpha", 0.0)), **result))
+        timing = dict(train_seconds=train_seconds, eval_seconds=time.perf_counter() - start)
+        alpha = float(getattr(model, "alpha", 0.0))
+        rows.append(dict(task=task, seed=seed, model=name, target=target, alpha=alpha, **timing, **result))
         curves[name] = curve.points
-        print(f"{task} seed {seed} {name}: return {result['mean_reward']:.1f}, SR {result['skip_ratio']:.3f}", flush=True)
+        print(
+            f"{task} seed {seed} {name}: return {result['mean_reward']:.1f}, SR {result['skip_ratio']:.3f}, "
+            f"train {train_seconds:.0f} s, evaluation {timing['eval_seconds']:.0f} s",
+            flush=True,
+        )
 
     ppo_curve = CurveCallback(job["curve_every"])
     policy = "CnnPolicy" if config.get("atari") else "MlpPolicy"
+    start = time.perf_counter()
     ppo = PPO(policy, train_env(task, seed, lazy=False), seed=seed, **config["ppo_kwargs"]).learn(pretrain, callback=ppo_curve)
-    add("PPO (P)", None, ppo, ppo_curve)
+    pretrain_seconds = time.perf_counter() - start
+    add("PPO (P)", None, ppo, ppo_curve, pretrain_seconds)
     with tempfile.TemporaryDirectory() as folder:
         snapshot = Path(folder) / "ppo.zip"
         ppo.save(snapshot)
@@ -295,20 +316,23 @@ def run_single_agent(job: dict[str, Any]) -> dict[str, Any]:
             start = time.perf_counter()
             lazy.learn(finetune, callback=lazy_curve)
             seconds[f"LazyPPO {target}"] = (time.perf_counter() - start, lazy.num_timesteps)
-            add(f"LazyPPO {target}", target, lazy, lazy_curve)
+            add(f"LazyPPO {target}", target, lazy, lazy_curve, seconds[f"LazyPPO {target}"][0])
     start, steps_before = time.perf_counter(), ppo.num_timesteps
     ppo_curve_more = CurveCallback(job["curve_every"])
     ppo.learn(finetune, callback=ppo_curve_more, reset_num_timesteps=False)
     seconds["PPO F"] = (time.perf_counter() - start, ppo.num_timesteps - steps_before)
     ppo_curve.points += ppo_curve_more.points
-    add("PPO (P+F)", None, ppo, ppo_curve)
+    add("PPO (P+F)", None, ppo, ppo_curve, pretrain_seconds + seconds["PPO F"][0])
     if job["tempo"]:
         # one env, as rl-zoo's DQN hyperparameters assume
         tempo_env = train_env(task, seed, lazy=False, n_envs=1)
-        tempo = TempoDQN(policy, tempo_env, skip_dim=MAX_SKIP + 1, seed=seed, **config["dqn_kwargs"])
+        dqn_kwargs = dict(config["dqn_kwargs"])
+        dqn_kwargs["policy_kwargs"] = dict(dqn_kwargs.get("policy_kwargs", {}), optimizer_kwargs=dict(fused=True))
+        tempo = TempoDQN(policy, tempo_env, skip_dim=MAX_SKIP + 1, seed=seed, **dqn_kwargs)
         tempo_curve = CurveCallback(job["curve_every"])
+        start = time.perf_counter()
         tempo.learn(pretrain + finetune, callback=tempo_curve)
-        add("TempoDQN (P+F)", None, tempo, tempo_curve)
+        add("TempoDQN (P+F)", None, tempo, tempo_curve, time.perf_counter() - start)
     ppo_rate = seconds["PPO F"][1] / seconds["PPO F"][0]
     throughput = {
         name: (steps / elapsed) / ppo_rate for name, (elapsed, steps) in seconds.items() if name.startswith("LazyPPO")
@@ -323,7 +347,9 @@ COST_PER_STEP = {"CartPole-v1": 5e-4, "Acrobot-v1": 6e-4, "LunarLander-v3": 8e-4
 def job_cost(job: dict[str, Any]) -> float:
     """:return: An estimate of a job's CPU seconds, to start the longest jobs first"""
     if job["kind"] == "multi":
-        return 4 * job["timesteps"] * job["agents"] / 3 / 1800
+        # MAPPO, then per target a fine-tuning of half the budget, and a from-scratch run if asked for
+        runs = 1 + len(job["targets"]) * (0.5 + (1.0 if job["scratch"] else 0.0))
+        return runs * job["timesteps"] * job["agents"] / 3 / 1800
     tempo = 2e-3 * (job["pretrain"] + job["finetune"]) if job["tempo"] else 0.0
     return (job["pretrain"] + job["finetune"]) * COST_PER_STEP.get(job["task"], 5e-3) + tempo
 
@@ -331,8 +357,8 @@ def job_cost(job: dict[str, Any]) -> float:
 def job_key(job: dict[str, Any]) -> str:
     """:return: A file name that identifies a job and its settings"""
     if job["kind"] == "multi":
-        return f"multi_N{job['agents']}_seed{job['seed']}_{job['timesteps']}"
-    tempo = "_tempo" if job["tempo"] else ""
+        return f"multi_N{job['agents']}_seed{job['seed']}_{job['timesteps']}{'' if job['scratch'] else '_ft'}"
+    tempo = "_tempo_fused" if job["tempo"] else ""
     return f"{job['task'].replace('/', '_')}_seed{job['seed']}_{job['pretrain']}_{job['finetune']}{tempo}"
 
 
@@ -577,6 +603,7 @@ def main() -> None:
                     timesteps=int(config["timesteps"] * args.scale),
                     curve_every=max(800, int(config["timesteps"] * args.scale) // 10),
                     overrides={},
+                    scratch=config["scratch"],
                 )
             )
     # longest first, so that the processes finish together; every finished job is kept in a cache folder, so that
