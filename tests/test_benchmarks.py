@@ -1,0 +1,55 @@
+"""The benchmark helpers that decide what a result says: the reproducibility check of two suite runs."""
+
+import pytest
+
+from benchmarks.compare_runs import compare
+
+
+def suite_json(scores: list[float], skip_ratios: list[float], spread_returns: list[float]) -> dict:
+    """:return: A minimal suite JSON: one single-agent cell and one multi-agent cell, one row per seed"""
+    single = [
+        dict(rows=[dict(task="CartPole-v1", model="LazyPPO 0.8", seed=seed, mean_reward=score, skip_ratio=ratio)])
+        for seed, (score, ratio) in enumerate(zip(scores, skip_ratios, strict=True))
+    ]
+    multi_rows = [
+        dict(model="LazyMAPPO fine-tuned", target=0.4, seed=seed, det_return=value, det_skip_ratio=0.5)
+        for seed, value in enumerate(spread_returns)
+    ]
+    return dict(single_agent=single, multi_agent=[dict(agents=3, rows=multi_rows)])
+
+
+def by_cell(records: list[dict]) -> dict[tuple[str, str, str], dict]:
+    return {(r["setting"], r["model"], r["metric"]): r for r in records}
+
+
+def test_identical_runs_are_within_noise_seed_for_seed():
+    raw = suite_json([400.0, 450.0, 500.0], [0.7, 0.75, 0.8], [-60.0, -58.0, -57.0])
+    records = compare(raw, raw)
+    assert len(records) == 4
+    assert all(r["within_noise"] and r["max_seed_difference"] == 0.0 for r in records)
+
+
+def test_difference_against_twice_the_standard_error():
+    first = suite_json([400.0, 450.0, 500.0], [0.7, 0.75, 0.8], [-60.0, -58.0, -56.0])
+    # scores: std 50 in both runs, standard error sqrt(2 * 50^2 / 3) = 40.8; a shift of 60 is within 2 x 40.8
+    # skip ratios: std 0.05, standard error 0.0408; a shift of 0.1 is more than 2 x 0.0408
+    second = suite_json([460.0, 510.0, 560.0], [0.8, 0.85, 0.9], [-60.0, -58.0, -56.0])
+    cells = by_cell(compare(first, second))
+    score = cells[("CartPole-v1", "LazyPPO 0.8", "score")]
+    assert score["difference"] == pytest.approx(60.0)
+    assert score["standard_error"] == pytest.approx((2 * 50.0**2 / 3) ** 0.5)
+    assert score["within_noise"]
+    assert score["max_seed_difference"] == pytest.approx(60.0)
+    ratio = cells[("CartPole-v1", "LazyPPO 0.8", "skip ratio")]
+    assert not ratio["within_noise"]
+    spread = cells[("simple_spread N=3", "LazyMAPPO fine-tuned 0.4", "score")]
+    assert spread["within_noise"] and spread["max_seed_difference"] == 0.0
+
+
+def test_a_change_where_seeds_agree_is_outside_noise():
+    # every seed agrees within each run: any change of the mean has no seed noise to hide in
+    first = suite_json([500.0, 500.0, 500.0], [0.0, 0.0, 0.0], [-60.0])
+    second = suite_json([499.0, 499.0, 499.0], [0.0, 0.0, 0.0], [-60.0])
+    cells = by_cell(compare(first, second))
+    assert not cells[("CartPole-v1", "LazyPPO 0.8", "score")]["within_noise"]
+    assert cells[("CartPole-v1", "LazyPPO 0.8", "skip ratio")]["within_noise"]
