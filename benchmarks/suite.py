@@ -492,7 +492,7 @@ def single_agent_verdicts(rows: list[dict[str, Any]]) -> list[str]:
         reached = saved >= 0.8 and relative(score, ppo_score) >= -TOLERANCE
         aim = "reached" if reached else "not reached"
         lines.append(
-            f"- {task}, {model}: {'; '.join(parts)}. {saved:.0%} fewer inferences than PPO; the aim (>= 80 % fewer, "
+            f"- {task}, {model}: {'; '.join(parts)}. {saved:.1%} fewer inferences than PPO; the aim (>= 80 % fewer, "
             f"score within 5 % of PPO (P+F) or better) is {aim}."
         )
     return lines
@@ -512,7 +512,7 @@ def multi_agent_verdicts(rows: list[dict[str, Any]], agents: int) -> list[str]:
         reached = saved >= 0.4 and relative(score, baseline) >= -TOLERANCE
         lines.append(
             f"- simple_spread N={agents}, {model} eps {target}: {verdict(score, baseline)} MAPPO ({score:.2f} vs "
-            f"{baseline:.2f}, {relative(score, baseline):+.1%}), {saved:.0%} fewer inferences; the aim (>= 40 % fewer, "
+            f"{baseline:.2f}, {relative(score, baseline):+.1%}), {saved:.1%} fewer inferences; the aim (>= 40 % fewer, "
             f"score within 5 % or better) is {'reached' if reached else 'not reached'}."
         )
     return lines
@@ -616,6 +616,8 @@ def main() -> None:
     if args.report_only and todo:
         raise SystemExit(f"--report-only: {len(todo)} jobs have no cached result in {cache}")
     start = time.perf_counter()
+    # the wall time of the invocation that ran the jobs, kept with the cache so that --report-only can quote it
+    invocation = cache / "_invocation.json"
     if todo and args.jobs > 1:
         with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
             for index, result in zip(todo, pool.imap(run_job, [jobs[i] for i in todo], chunksize=1), strict=True):
@@ -625,6 +627,19 @@ def main() -> None:
             cached[index].write_text(json.dumps(run_job(jobs[index]), default=float))
     results = [json.loads(cached[index].read_text()) for index in range(len(jobs))]
     wall_seconds = time.perf_counter() - start
+    if todo:
+        invocation.write_text(json.dumps(dict(wall_seconds=wall_seconds, jobs_run=len(todo), processes=args.jobs)))
+    if not todo and invocation.is_file():
+        ran = json.loads(invocation.read_text())
+        wall_seconds = ran["wall_seconds"]
+        timing = (
+            f"{ran['wall_seconds'] / 60:.0f} min wall for the {ran['jobs_run']} jobs run in {ran['processes']} processes "
+            "by the invocation that filled the cache (this report was rewritten from it)"
+        )
+    else:
+        timing = (
+            f"{wall_seconds / 60:.0f} min wall for the {len(todo)} jobs run by this invocation (the others from its cache)"
+        )
 
     single = [result for result in results if result["kind"] == "single"]
     rows = [row for result in single for row in result["rows"]]
@@ -634,8 +649,7 @@ def main() -> None:
     lines = [
         f"# Benchmark suite, profile `{args.profile}`",
         "",
-        f"Seeds {seeds}; {len(jobs)} jobs in {args.jobs} processes, {wall_seconds / 60:.0f} min wall for the "
-        f"{len(todo)} jobs run by this invocation (the others from its cache), "
+        f"Seeds {seeds}; {len(jobs)} jobs, {timing}, "
         f"{sum(r['job_seconds'] for r in results) / 60:.0f} min summed over all jobs; max_skip {MAX_SKIP}; "
         f"{profile['episodes']} deterministic evaluation episodes per model and seed (seeded resets). Budgets in primitive "
         "steps: P pre-training, F fine-tuning (PPO (P+F) trains the same PPO F steps more; TempoDQN trains P + F).",
