@@ -2,10 +2,11 @@
 Does a second run of the benchmark suite reproduce the first within seed noise?
 
 For every cell of the two runs' JSON files (single-agent: task and model; multi-agent: agents, model and target) it
-compares the mean deterministic score and skip ratio over seeds. A difference counts as within seed noise when it is
-at most twice its standard error, ``2 * sqrt(std_a^2 / n_a + std_b^2 / n_b)`` (the seed-to-seed standard deviations
-of the two runs). It also reports the largest per-seed difference, which is 0 where a seed trained the same model
-twice.
+compares the mean deterministic score and skip ratio over seeds, and for single-agent models also the two wall-clock
+measurements: the inference time ratio against PPO (P+F) and LazyPPO's training throughput against PPO's. A
+difference counts as within seed noise when it is at most twice its standard error,
+``2 * sqrt(std_a^2 / n_a + std_b^2 / n_b)`` (the seed-to-seed standard deviations of the two runs). It also reports
+the largest per-seed difference, which is 0 where a seed trained the same model twice.
 
     python -m benchmarks.compare_runs benchmarks/results/suite_quick.json benchmarks/results/suite_quick_rerun.json
 
@@ -32,9 +33,16 @@ def cells(raw: dict[str, Any]) -> dict[tuple[str, str, str], dict[int, float]]:
     """
     found: dict[tuple[str, str, str], dict[int, float]] = {}
     for result in raw["single_agent"]:
+        baseline = next(row for row in result["rows"] if row["model"] == "PPO (P+F)")
         for row in result["rows"]:
             for metric, key in (("score", "mean_reward"), ("skip ratio", "skip_ratio")):
                 found.setdefault((row["task"], row["model"], metric), {})[row["seed"]] = float(row[key])
+            if row is not baseline:
+                # wall-clock measurements: the network time per primitive step relative to PPO (P+F)'s
+                time_ratio = (row["inference_seconds"] / row["steps"]) / (baseline["inference_seconds"] / baseline["steps"])
+                found.setdefault((row["task"], row["model"], "time ratio"), {})[row["seed"]] = float(time_ratio)
+        for model, ratio in result["throughput"].items():
+            found.setdefault((result["task"], model, "training throughput"), {})[result["seed"]] = float(ratio)
     for group in raw["multi_agent"]:
         setting = f"simple_spread N={group['agents']}"
         for row in group["rows"]:
@@ -84,7 +92,9 @@ def markdown(records: list[dict[str, Any]], path_a: Path, path_b: Path) -> str:
     lines = [
         f"# Reproducibility: `{path_a.name}` (run A) against `{path_b.name}` (run B)",
         "",
-        f"Mean over seeds of each cell's deterministic score and skip ratio. Within seed noise: |B - A| <= "
+        f"Mean over seeds of each cell's deterministic score and skip ratio, and of the wall-clock ratios (network time "
+        "per primitive step against PPO (P+F), training steps per second against PPO), which depend on the machine's "
+        "load as well as on the seed. Within seed noise: |B - A| <= "
         f"{NOISE_FACTOR:g} x the standard error of the difference (from the seed-to-seed std of both runs). "
         "'max per-seed diff.' is the largest |B - A| of one seed: 0 means that seed trained the same model twice.",
         "",

@@ -7,8 +7,19 @@ from benchmarks.compare_runs import compare
 
 def suite_json(scores: list[float], skip_ratios: list[float], spread_returns: list[float]) -> dict:
     """:return: A minimal suite JSON: one single-agent cell and one multi-agent cell, one row per seed"""
+
+    def row(model: str, seed: int, score: float, ratio: float, seconds: float) -> dict:
+        measured = dict(mean_reward=score, skip_ratio=ratio, inference_seconds=seconds, steps=100)
+        return dict(task="CartPole-v1", model=model, seed=seed, **measured)
+
     single = [
-        dict(rows=[dict(task="CartPole-v1", model="LazyPPO 0.8", seed=seed, mean_reward=score, skip_ratio=ratio)])
+        dict(
+            task="CartPole-v1",
+            seed=seed,
+            # the lazy model's network time per step is (1 - skip ratio) of PPO's
+            rows=[row("PPO (P+F)", seed, 500.0, 0.0, 1.0), row("LazyPPO 0.8", seed, score, ratio, 1.0 - ratio)],
+            throughput={"LazyPPO 0.8": 2.0},
+        )
         for seed, (score, ratio) in enumerate(zip(scores, skip_ratios, strict=True))
     ]
     multi_rows = [
@@ -25,7 +36,8 @@ def by_cell(records: list[dict]) -> dict[tuple[str, str, str], dict]:
 def test_identical_runs_are_within_noise_seed_for_seed():
     raw = suite_json([400.0, 450.0, 500.0], [0.7, 0.75, 0.8], [-60.0, -58.0, -57.0])
     records = compare(raw, raw)
-    assert len(records) == 4
+    # single-agent: score and skip ratio of both models, the lazy model's time ratio and throughput; multi: 2
+    assert len(records) == 8
     assert all(r["within_noise"] and r["max_seed_difference"] == 0.0 for r in records)
 
 
@@ -42,6 +54,8 @@ def test_difference_against_twice_the_standard_error():
     assert score["max_seed_difference"] == pytest.approx(60.0)
     ratio = cells[("CartPole-v1", "LazyPPO 0.8", "skip ratio")]
     assert not ratio["within_noise"]
+    time_ratio = cells[("CartPole-v1", "LazyPPO 0.8", "time ratio")]
+    assert time_ratio["mean_a"] == pytest.approx(0.25) and time_ratio["mean_b"] == pytest.approx(0.15)
     spread = cells[("simple_spread N=3", "LazyMAPPO fine-tuned 0.4", "score")]
     assert spread["within_noise"] and spread["max_seed_difference"] == 0.0
 
