@@ -186,12 +186,16 @@ PROFILES: dict[str, dict[str, Any]] = {
 }
 
 
-def register_minatar() -> None:
-    """Register MinAtar's gymnasium ids (once)."""
-    if "MinAtar/Breakout-v1" not in gym.registry:
+def register_task_envs(task: str) -> None:
+    """Register the gymnasium ids of ``task``'s package, once: MinAtar's, or ale-py's for the Atari games."""
+    if task.startswith("MinAtar/") and task not in gym.registry:
         from minatar.gym import register_envs
 
         register_envs()
+    if TASKS[task].get("atari") and task not in gym.registry:
+        import ale_py
+
+        gym.register_envs(ale_py)
 
 
 def train_env(task: str, seed: int, lazy: bool, gamma: float = 0.99, n_envs: int | None = None) -> VecEnv:
@@ -275,8 +279,8 @@ def run_single_agent(job: dict[str, Any]) -> dict[str, Any]:
     :return: ``rows`` (one per model), ``curves`` (per model) and ``throughput``
     """
     th.set_num_threads(1)
-    register_minatar()
     task, seed, pretrain, finetune = job["task"], job["seed"], job["pretrain"], job["finetune"]
+    register_task_envs(task)
     config = TASKS[task]
     rows, curves, seconds = [], {}, {}
 

@@ -22,29 +22,7 @@ from sb3_lazyact import (
     quantize_acting_policy,
 )
 from sb3_lazyact.common.deploy import DeterministicActor, build_lazy_actor
-from tests.envs import TargetEnv
-
-
-class ImageEnv(gym.Env):
-    """36 x 36 x 1 uint8 images (channel-last, NatureCNN's smallest input), 3 actions, 20-step episodes."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.observation_space = spaces.Box(0, 255, shape=(36, 36, 1), dtype=np.uint8)
-        self.action_space = spaces.Discrete(3)
-        self.t = 0
-
-    def _obs(self) -> np.ndarray:
-        return self.np_random.integers(0, 256, size=(36, 36, 1), dtype=np.uint8)
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
-        super().reset(seed=seed)
-        self.t = 0
-        return self._obs(), {}
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
-        self.t += 1
-        return self._obs(), float(action == 1), False, self.t >= 20, {}
+from tests.envs import ImageEnv, TargetEnv
 
 
 class DiscreteObsEnv(gym.Env):

@@ -6,6 +6,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_lazyact import LazyPPO, LazyRunner, evaluate_lazy_policy, make_lazy_vec_env
+from tests.envs import ImageEnv
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +66,22 @@ def test_plain_ppo_infers_at_every_step_and_matches_sb3():
     mean, _ = evaluate_policy(ppo, make_vec_env("CartPole-v1", n_envs=1, seed=5), n_eval_episodes=3)
     assert result["mean_reward"] == pytest.approx(mean)
     assert result["flops_per_inference"] > 0
+
+
+@pytest.mark.parametrize("algo", ["PPO", "LazyPPO"])
+def test_raw_channel_last_images_are_transposed_like_sb3_does(algo):
+    # SB3 trains CNN policies on channel-first images (VecTransposeImage); the raw evaluation env is channel-last
+    cnn = dict(features_extractor_kwargs=dict(features_dim=16))
+    if algo == "PPO":
+        model = PPO("CnnPolicy", ImageEnv(), n_steps=32, batch_size=32, policy_kwargs=cnn, seed=0)
+    else:
+        env = make_lazy_vec_env(ImageEnv, n_envs=1, max_skip=2, seed=0)
+        model = LazyPPO("CnnPolicy", env, max_skip=2, n_steps=32, batch_size=32, policy_kwargs=cnn, seed=0)
+    assert model.observation_space.shape == (1, 36, 36)
+    result = evaluate_lazy_policy(model, ImageEnv(), n_eval_episodes=2)
+    assert result["steps"] == 40 and result["inferences"] <= 40
+    if algo == "PPO":
+        assert result["inferences"] == 40
 
 
 def test_flops_scale_with_inferences(lazy_model):

@@ -12,7 +12,8 @@ from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import ActorCriticPolicy
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor, is_vecenv_wrapped
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor, VecTransposeImage, is_vecenv_wrapped
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -278,6 +279,27 @@ def _is_wrapped(env: gym.Env, wrapper: type[gym.Wrapper]) -> bool:
     return False
 
 
+def transpose_image_env(policy: ActorCriticPolicy, env: VecEnv) -> VecEnv:
+    """
+    Give a raw env with channel-last images the channel-first layout SB3 trained the policy on (SB3 wraps training
+    envs in ``VecTransposeImage`` the same way).
+
+    :param policy: LazyAct or plain actor-critic policy
+    :param env: The raw VecEnv
+    :return: ``env``, wrapped in ``VecTransposeImage`` where that makes its observation space the policy's
+    """
+    space = env.observation_space
+    if (
+        isinstance(space, spaces.Box)
+        and space != policy.observation_space
+        and is_image_space(space)
+        and not is_image_space_channels_first(space)
+        and VecTransposeImage.transpose_space(space) == policy.observation_space
+    ):
+        return VecTransposeImage(env)
+    return env
+
+
 def check_env_matches_model(policy: ActorCriticPolicy, env: VecEnv) -> None:
     """
     Check that a raw env's spaces fit the policy.
@@ -366,7 +388,7 @@ def evaluate_lazy_policy(
         if acting_policy is not None:
             raise ValueError("quantize=True builds its own acting_policy: pass one or the other, got both")
         acting_policy = quantize_acting_policy(policy)
-    vec_env = _as_raw_vec_env(env)  # type: ignore[arg-type]
+    vec_env = transpose_image_env(policy, _as_raw_vec_env(env))  # type: ignore[arg-type]
     check_env_matches_model(policy, vec_env)
     is_monitored = is_vecenv_wrapped(vec_env, VecMonitor) or vec_env.env_is_wrapped(Monitor)[0]
 
