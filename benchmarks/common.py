@@ -57,6 +57,16 @@ def write_results(name: str, markdown: str, raw: dict[str, Any]) -> tuple[Path, 
     return md_path, json_path
 
 
+def per_step_ratio(row: dict[str, Any], baseline: dict[str, Any], key: str) -> float:
+    """
+    :param row: An evaluation row (``evaluate_lazy_policy``'s keys)
+    :param baseline: The row of the model to compare with, same task and seed
+    :param key: A total over the evaluation, such as ``flops`` or ``inference_seconds``
+    :return: ``row``'s ``key`` per primitive step over ``baseline``'s
+    """
+    return (row[key] / row["steps"]) / (baseline[key] / baseline["steps"])
+
+
 README = Path(__file__).resolve().parent.parent / "README.md"
 
 

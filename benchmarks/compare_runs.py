@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import write_results
+from benchmarks.common import per_step_ratio, write_results
 
 NOISE_FACTOR = 2.0  # a difference of at most this many standard errors is within seed noise
 
@@ -39,7 +39,7 @@ def cells(raw: dict[str, Any]) -> dict[tuple[str, str, str], dict[int, float]]:
                 found.setdefault((row["task"], row["model"], metric), {})[row["seed"]] = float(row[key])
             if row is not baseline:
                 # wall-clock measurements: the network time per primitive step relative to PPO (P+F)'s
-                time_ratio = (row["inference_seconds"] / row["steps"]) / (baseline["inference_seconds"] / baseline["steps"])
+                time_ratio = per_step_ratio(row, baseline, "inference_seconds")
                 found.setdefault((row["task"], row["model"], "time ratio"), {})[row["seed"]] = float(time_ratio)
         for model, ratio in result["throughput"].items():
             found.setdefault((result["task"], model, "training throughput"), {})[result["seed"]] = float(ratio)

@@ -44,7 +44,7 @@ from stable_baselines3.common.env_util import make_atari_env, make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
 
 from benchmarks import mappo_benchmark
-from benchmarks.common import RESULTS_DIR, update_readme, write_results
+from benchmarks.common import RESULTS_DIR, per_step_ratio, update_readme, write_results
 from benchmarks.tempo_cartpole import ZOO_CARTPOLE_DQN
 from sb3_lazyact import LazyPPO, MinAtarCNN, TempoDQN, evaluate_lazy_policy, make_lazy_atari_env, make_lazy_vec_env
 from sb3_lazyact.quickstart import FINETUNE_KWARGS as CARTPOLE_FINETUNE_KWARGS
@@ -450,15 +450,8 @@ def single_agent_tables(
             if not group:
                 continue
             by_seed = {row["seed"]: row for row in ppo}
-            flops = [
-                (row["flops"] / row["steps"]) / (by_seed[row["seed"]]["flops"] / by_seed[row["seed"]]["steps"])
-                for row in group
-            ]
-            times = [
-                (row["inference_seconds"] / row["steps"])
-                / (by_seed[row["seed"]]["inference_seconds"] / by_seed[row["seed"]]["steps"])
-                for row in group
-            ]
+            flops = [per_step_ratio(row, by_seed[row["seed"]], "flops") for row in group]
+            times = [per_step_ratio(row, by_seed[row["seed"]], "inference_seconds") for row in group]
             saved = 1.0 - mean(group, "inferences_per_step")
             score = relative(mean(group, "mean_reward"), mean(ppo, "mean_reward"))
             lines.append(f"| {task} | {model} | {saved:.1%} | {np.mean(flops):.3f} | {np.mean(times):.3f} | {score:+.1%} |")
@@ -631,13 +624,14 @@ def main() -> None:
             cached[index].write_text(json.dumps(run_job(jobs[index]), default=float))
     results = [json.loads(cached[index].read_text()) for index in range(len(jobs))]
     wall_seconds = time.perf_counter() - start
+    from_cache = not todo and invocation.is_file()
     if todo:
         invocation.write_text(json.dumps(dict(wall_seconds=wall_seconds, jobs_run=len(todo), processes=args.jobs)))
-    if not todo and invocation.is_file():
+    if from_cache:
         ran = json.loads(invocation.read_text())
         wall_seconds = ran["wall_seconds"]
         timing = (
-            f"{ran['wall_seconds'] / 60:.0f} min wall for the {ran['jobs_run']} jobs run in {ran['processes']} processes "
+            f"{wall_seconds / 60:.0f} min wall for the {ran['jobs_run']} jobs run in {ran['processes']} processes "
             "by the invocation that filled the cache (this report was rewritten from it)"
         )
     else:
