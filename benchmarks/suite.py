@@ -52,7 +52,8 @@ from sb3_lazyact.quickstart import PRETRAIN_KWARGS as CARTPOLE_PRETRAIN_KWARGS
 
 TARGETS = (0.7, 0.8)
 MAX_SKIP = 9
-# Fine-tuning recipe of the tasks other than CartPole: the CartPole recipe's choices at each task's rollout size
+# Fine-tuning recipe of the tasks other than CartPole: the first CartPole recipe's choices (before the current one
+# of sb3_lazyact.quickstart) at each task's rollout size
 GENERIC_FINETUNE_KWARGS: dict[str, Any] = dict(
     batch_size=256,
     n_epochs=4,

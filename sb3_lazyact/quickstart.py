@@ -6,6 +6,7 @@ from typing import Any
 import gymnasium as gym
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_lazyact.common.env_util import make_lazy_vec_env
 from sb3_lazyact.common.evaluation import evaluate_lazy_policy
@@ -27,20 +28,24 @@ PRETRAIN_KWARGS: dict[str, Any] = dict(
     clip_range=lambda progress: 0.2 * progress,
 )
 
-# Constrained fine-tuning (benchmarks/results/tune_*.md compare variants over 5 seeds; this is the best found)
+# Constrained fine-tuning (benchmarks/results/cartpole_finetune.md: 10 seeds per target; tune_*.md compare the
+# variants tried before). A skip entropy bonus of 0.1 keeps long skips explored after the skip head starts at
+# k = 0, a learning rate decayed linearly to 0 settles the policy that is deployed, and alpha_lr 0.5 brings the
+# deterministic skip ratio to the target; the action head sees onehot(k) and keeps a small entropy bonus.
 FINETUNE_KWARGS: dict[str, Any] = dict(
     n_steps=64,
-    batch_size=256,
-    n_epochs=10,
-    learning_rate=1e-3,
+    batch_size=128,
+    n_epochs=20,
+    learning_rate=LinearSchedule(2e-3, 0.0, 1.0),
     skip_lr_scale=5.0,
     clip_range=0.2,
     alpha_lr=0.5,
     alpha_update_interval=100,
-    skip_ent_coef=0.01,
+    skip_ent_coef=0.1,
+    ent_coef=0.01,
     trainable="all",
     initial_no_skip_prob=0.98,
-    policy_kwargs=dict(condition_action_on_skip=False),
+    policy_kwargs=dict(condition_action_on_skip=True),
 )
 
 

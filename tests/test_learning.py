@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_lazyact import evaluate_lazy_policy, skip_ratio
 from sb3_lazyact.quickstart import ENV_ID, finetune_lazy, pretrain_ppo
@@ -42,8 +43,9 @@ def test_constraint_moves_the_skip_ratio_from_zero_to_the_target(pretrained):
 @pytest.mark.slow
 @pytest.mark.parametrize("target, min_skip_ratio", [(0.8, 0.75), (0.5, 0.45)])
 def test_issue_criterion(pretrained, target, min_skip_ratio):
+    # seed 0 of benchmarks/cartpole_finetune.py, evaluated on the same seeded episodes
     model = finetune_lazy(pretrained, target_skip_ratio=target, total_timesteps=100_000, seed=0)
-    result = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=20, count_flops=False)
+    result = evaluate_lazy_policy(model, make_vec_env(ENV_ID, n_envs=1, seed=1000), n_eval_episodes=20, count_flops=False)
     assert result["skip_ratio"] >= min_skip_ratio
     assert result["mean_reward"] >= 475
 
