@@ -28,10 +28,10 @@ PRETRAIN_KWARGS: dict[str, Any] = dict(
     clip_range=lambda progress: 0.2 * progress,
 )
 
-# Constrained fine-tuning (benchmarks/results/cartpole_finetune.md: 10 seeds per target; tune_*.md compare the
-# variants tried before). A skip entropy bonus of 0.1 keeps long skips explored after the skip head starts at
-# k = 0, a learning rate decayed linearly to 0 settles the policy that is deployed, and alpha_lr 0.5 brings the
-# deterministic skip ratio to the target; the action head sees onehot(k) and keeps a small entropy bonus.
+# Constrained fine-tuning (benchmarks/results/cartpole_finetune.md: 10 seeds per target; tune_*.md compare variants
+# of the previous recipe). A skip entropy bonus of 0.1 keeps long skips explored after the skip head starts at
+# k = 0, and a learning rate decayed linearly to 0 settles the policy that is deployed; the action head sees
+# onehot(k) and keeps a small entropy bonus.
 FINETUNE_KWARGS: dict[str, Any] = dict(
     n_steps=64,
     batch_size=128,
