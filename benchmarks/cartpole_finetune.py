@@ -3,7 +3,10 @@ CartPole-v1: pre-train PPO without skipping, convert with LazyPPO.from_ppo, fine
 steps under each skip target, evaluate deterministically (20 episodes) on the raw env with the action-queue
 runner. One pre-trained PPO per seed, shared by all targets of that seed.
 
-    python -m benchmarks.cartpole_finetune --seeds 0 1 2 --targets 0.5 0.8
+    python -m benchmarks.cartpole_finetune --seeds 0 1 2 --targets 0.0 0.5 0.8
+
+Target 0.0 fine-tunes with the same recipe but no constraint (alpha stays 0): the skip ratio it reaches is what the
+multiplier did not have to do.
 """
 
 import argparse
@@ -18,6 +21,10 @@ from stable_baselines3.common.vec_env import VecEnv
 from benchmarks.common import command_line, update_readme, write_results
 from sb3_lazyact.common.evaluation import evaluate_lazy_policy
 from sb3_lazyact.quickstart import ENV_ID, FINETUNE_KWARGS, finetune_lazy, pretrain_ppo
+
+# The LazyPPO issue's bar: deterministic return >= 475 with at least this deterministic skip ratio, per target
+ISSUE_MIN_SKIP_RATIO = {0.8: 0.75, 0.5: 0.45}
+MEETS = {True: "yes", False: "no", None: "-"}
 
 
 def eval_env(seed: int) -> VecEnv:
@@ -65,8 +72,11 @@ def main() -> None:
                 primitive_steps=lazy.num_timesteps,
                 gradient_steps=lazy._n_gradient_steps,
                 finetune_seconds=seconds,
-                meets_issue_criterion=bool(
-                    det["mean_reward"] >= 475 and det["skip_ratio"] >= {0.8: 0.75, 0.5: 0.45}.get(target, target - 0.05)
+                # the LazyPPO issue's bar, defined at its two targets (None elsewhere, e.g. the unconstrained 0.0)
+                meets_issue_criterion=(
+                    bool(det["mean_reward"] >= 475 and det["skip_ratio"] >= ISSUE_MIN_SKIP_RATIO[target])
+                    if target in ISSUE_MIN_SKIP_RATIO
+                    else None
                 ),
             )
             runs.append(run)
@@ -88,7 +98,7 @@ def main() -> None:
         lines.append(
             f"| {r['seed']} | {r['target']} | {r['ppo_return']:.1f} | {r['det_return']:.1f} +- {r['det_return_std']:.1f} "
             f"| {r['det_skip_ratio']:.3f} | {r['stoch_return']:.1f} | {r['stoch_skip_ratio']:.3f} | {r['alpha']:.2f} "
-            f"| {r['decisions']} / {r['primitive_steps']} | {'yes' if r['meets_issue_criterion'] else 'no'} |"
+            f"| {r['decisions']} / {r['primitive_steps']} | {MEETS[r['meets_issue_criterion']]} |"
         )
     lines.append("")
     for target in args.targets:
@@ -96,8 +106,14 @@ def main() -> None:
         lines.append(
             f"- target {target}: deterministic return {np.mean([r['det_return'] for r in cell]):.1f} "
             f"(min {min(r['det_return'] for r in cell):.1f}), deterministic skip ratio "
-            f"{np.mean([r['det_skip_ratio'] for r in cell]):.3f} (min {min(r['det_skip_ratio'] for r in cell):.3f}); "
-            f"{sum(r['meets_issue_criterion'] for r in cell)}/{len(cell)} seeds meet the issue's criterion"
+            f"{np.mean([r['det_skip_ratio'] for r in cell]):.3f} (min {min(r['det_skip_ratio'] for r in cell):.3f})"
+            + (
+                f"; {sum(r['meets_issue_criterion'] for r in cell)}/{len(cell)} seeds meet the issue's criterion"
+                if target in ISSUE_MIN_SKIP_RATIO
+                else " (no constraint: what the recipe skips without the multiplier)"
+                if target == 0.0
+                else ""
+            )
         )
     lines += ["", "Fine-tuning hyperparameters: `" + repr({**FINETUNE_KWARGS, **overrides}) + "`"]
     paths = write_results(args.name, "\n".join(lines), dict(args=vars(args), runs=runs))
