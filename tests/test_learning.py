@@ -1,6 +1,6 @@
 """
 Learning on CartPole-v1: a PPO pre-trained without skipping is converted with ``LazyPPO.from_ppo`` and
-fine-tuned under a skip target. The fast test runs in CI; the full criterion of the LazyPPO issue is behind
+fine-tuned under a skip target. The fast tests run in CI; the full criterion of the LazyPPO issue is behind
 the ``slow`` marker (``pytest -m slow``) and its numbers across seeds are in
 benchmarks/results/cartpole_finetune.md.
 """
@@ -23,8 +23,8 @@ def pretrained():
     return ppo
 
 
-def test_constraint_moves_the_skip_ratio_from_zero_to_the_target(pretrained):
-    model = finetune_lazy(pretrained, target_skip_ratio=0.5, total_timesteps=0, seed=0)
+def test_recipe_fine_tunes_the_converted_ppo_to_a_lazy_policy(pretrained):
+    model = finetune_lazy(pretrained, target_skip_ratio=0.8, total_timesteps=0, seed=0)
     start = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=3, count_flops=False)
     assert start["skip_ratio"] == 0.0 and start["mean_reward"] >= 475, "the converted policy acts as the PPO did"
     # expected skip ratio of the stochastic policy at the start: E[k] / (E[k] + 1) < 0.1
@@ -33,11 +33,11 @@ def test_constraint_moves_the_skip_ratio_from_zero_to_the_target(pretrained):
     mean_skip = (probs * th.arange(probs.shape[1])).sum(dim=1).mean().item()
     assert mean_skip / (mean_skip + 1) < 0.1, "the converted policy starts by skipping almost nothing"
     model.learn(60_000, reset_num_timesteps=False)
-    result = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=10, count_flops=False)
-    assert model.alpha > 0, "the multiplier had to rise to push the skip ratio up"
-    assert result["skip_ratio"] >= 0.45
-    assert result["mean_reward"] >= 200
-    assert skip_ratio(model.rollout_buffer.primitive_steps.flatten()) >= 0.4
+    result = evaluate_lazy_policy(model, make_vec_env(ENV_ID, n_envs=1, seed=1000), n_eval_episodes=10, count_flops=False)
+    assert model.alpha > 0.5, "the constraint binds at 0.8: the multiplier is still pushing"
+    assert result["skip_ratio"] >= 0.7
+    assert result["mean_reward"] >= 400
+    assert skip_ratio(model.rollout_buffer.primitive_steps.flatten()) >= 0.6
 
 
 @pytest.mark.slow
@@ -65,3 +65,48 @@ def test_reward_alone_teaches_the_skip_head_when_skipping_costs_return():
     result = evaluate_lazy_policy(model, TargetEnv(), n_eval_episodes=20, count_flops=False)
     assert result["skip_ratio"] < 0.1
     assert result["mean_reward"] >= 47
+
+
+def test_constraint_pushes_the_skip_ratio_up_against_the_reward():
+    # On TargetEnv every repeated step earns 0.5 instead of 1 on average, so the reward alone teaches k = 0 (the
+    # test above); starting from a skip head that skips almost nothing, only the multiplier can raise the ratio
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_lazyact import LazyPPO, make_lazy_vec_env
+
+    from .envs import TargetEnv
+
+    class AlphaTrace(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.alphas: list[float] = []
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            self.alphas.append(self.model.alpha)
+
+    env = make_lazy_vec_env(TargetEnv, n_envs=4, max_skip=4, gamma=0.9, seed=0)
+    model = LazyPPO(
+        "MlpPolicy",
+        env,
+        max_skip=4,
+        gamma=0.9,
+        n_steps=64,
+        batch_size=64,
+        skip_lr_scale=5.0,
+        target_skip_ratio=0.5,
+        alpha_lr=0.5,
+        policy_kwargs=dict(initial_no_skip_prob=0.98),
+        seed=0,
+    )
+    start = evaluate_lazy_policy(model, TargetEnv(), n_eval_episodes=5, count_flops=False, deterministic=False)
+    assert start["skip_ratio"] < 0.1
+    trace = AlphaTrace()
+    model.learn(40_000, callback=trace)
+    result = evaluate_lazy_policy(model, TargetEnv(), n_eval_episodes=20, count_flops=False)
+    assert max(trace.alphas) > 0.1, "the multiplier rose while the skip ratio was under the target"
+    assert result["skip_ratio"] >= 0.45
+    # random actions earn 25 per episode; the best policy at a skip ratio of 0.5 earns 37.5
+    assert result["mean_reward"] >= 30
