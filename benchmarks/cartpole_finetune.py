@@ -103,17 +103,16 @@ def main() -> None:
     lines.append("")
     for target in args.targets:
         cell = [r for r in runs if r["target"] == target]
+        verdict = ""
+        if target in ISSUE_MIN_SKIP_RATIO:
+            verdict = f"; {sum(r['meets_issue_criterion'] for r in cell)}/{len(cell)} seeds meet the issue's criterion"
+        elif target == 0.0:
+            verdict = " (no constraint: what the recipe skips without the multiplier)"
         lines.append(
             f"- target {target}: deterministic return {np.mean([r['det_return'] for r in cell]):.1f} "
             f"(min {min(r['det_return'] for r in cell):.1f}), deterministic skip ratio "
             f"{np.mean([r['det_skip_ratio'] for r in cell]):.3f} (min {min(r['det_skip_ratio'] for r in cell):.3f})"
-            + (
-                f"; {sum(r['meets_issue_criterion'] for r in cell)}/{len(cell)} seeds meet the issue's criterion"
-                if target in ISSUE_MIN_SKIP_RATIO
-                else " (no constraint: what the recipe skips without the multiplier)"
-                if target == 0.0
-                else ""
-            )
+            f"{verdict}"
         )
     lines += ["", "Fine-tuning hyperparameters: `" + repr({**FINETUNE_KWARGS, **overrides}) + "`"]
     paths = write_results(args.name, "\n".join(lines), dict(args=vars(args), runs=runs))

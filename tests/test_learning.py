@@ -9,8 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.env_util import make_vec_env
 
+from benchmarks.cartpole_finetune import eval_env
 from sb3_lazyact import evaluate_lazy_policy, skip_ratio
 from sb3_lazyact.quickstart import ENV_ID, finetune_lazy, pretrain_ppo
 
@@ -33,7 +33,7 @@ def test_recipe_fine_tunes_the_converted_ppo_to_a_lazy_policy(pretrained):
     mean_skip = (probs * th.arange(probs.shape[1])).sum(dim=1).mean().item()
     assert mean_skip / (mean_skip + 1) < 0.1, "the converted policy starts by skipping almost nothing"
     model.learn(60_000, reset_num_timesteps=False)
-    result = evaluate_lazy_policy(model, make_vec_env(ENV_ID, n_envs=1, seed=1000), n_eval_episodes=10, count_flops=False)
+    result = evaluate_lazy_policy(model, eval_env(seed=0), n_eval_episodes=10, count_flops=False)
     assert model.alpha > 0.5, "the constraint binds at 0.8: the multiplier is still pushing"
     assert result["skip_ratio"] >= 0.7
     assert result["mean_reward"] >= 400
@@ -45,7 +45,7 @@ def test_recipe_fine_tunes_the_converted_ppo_to_a_lazy_policy(pretrained):
 def test_issue_criterion(pretrained, target, min_skip_ratio):
     # seed 0 of benchmarks/cartpole_finetune.py, evaluated on the same seeded episodes
     model = finetune_lazy(pretrained, target_skip_ratio=target, total_timesteps=100_000, seed=0)
-    result = evaluate_lazy_policy(model, make_vec_env(ENV_ID, n_envs=1, seed=1000), n_eval_episodes=20, count_flops=False)
+    result = evaluate_lazy_policy(model, eval_env(seed=0), n_eval_episodes=20, count_flops=False)
     assert result["skip_ratio"] >= min_skip_ratio
     assert result["mean_reward"] >= 475
 
