@@ -5,6 +5,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_lazyact.common.validation import check_non_negative_float
 from sb3_lazyact.common.wrappers import LAZYACT_INFO_KEY
 
 
@@ -76,12 +77,10 @@ class LagrangianCallback(BaseCallback):
             or not 0.0 <= target_skip_ratio < 1.0
         ):
             raise ValueError(f"target_skip_ratio must be a float in [0, 1), got {target_skip_ratio!r}")
-        if isinstance(alpha_lr, bool) or not isinstance(alpha_lr, (int, float)) or not alpha_lr >= 0:
-            raise ValueError(f"alpha_lr must be a float >= 0, got {alpha_lr!r}")
+        check_non_negative_float("alpha_lr", alpha_lr, "the multiplier's step size")
         if isinstance(update_interval, bool) or not isinstance(update_interval, (int, np.integer)) or update_interval < 1:
             raise ValueError(f"alpha_update_interval must be an int >= 1 (gradient steps), got {update_interval!r}")
-        if isinstance(initial_alpha, bool) or not isinstance(initial_alpha, (int, float)) or not initial_alpha >= 0:
-            raise ValueError(f"initial_alpha must be a float >= 0, got {initial_alpha!r}")
+        check_non_negative_float("initial_alpha", initial_alpha, "the multiplier's starting value")
         self.target_skip_ratio = float(target_skip_ratio)
         self.alpha_lr = float(alpha_lr)
         self.update_interval = int(update_interval)
@@ -201,8 +200,7 @@ class PIDLagrangianCallback(LagrangianCallback):
             target_skip_ratio, alpha_lr=ki, update_interval=update_interval, initial_alpha=initial_alpha, verbose=verbose
         )
         for name, value in (("kp", kp), ("kd", kd)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
-                raise ValueError(f"{name} must be a float >= 0, got {value!r}")
+            check_non_negative_float(name, value)
         self.kp = float(kp)
         self.kd = float(kd)
         self.integral = float(initial_alpha)
@@ -246,6 +244,8 @@ def make_lagrangian_callback(
     :return: The callback
     """
     target_skip_ratio = check_target_skip_ratio(target_skip_ratio, max_skip)
+    alpha_kp = check_non_negative_float("alpha_kp", alpha_kp, "proportional gain")
+    alpha_kd = check_non_negative_float("alpha_kd", alpha_kd, "derivative gain")
     if alpha_kp or alpha_kd:
         return PIDLagrangianCallback(
             target_skip_ratio=target_skip_ratio,

@@ -1,7 +1,10 @@
 """Argument checks shared by LazyPPO and LazyMAPPO: each names the parameter, the value and what is allowed."""
 
+import math
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 # Choices of the constructor arguments that LazyPPO and LazyMAPPO share
 COST_TYPES = ("ratio", "constant")
@@ -47,6 +50,49 @@ def check_positive_float(name: str, value: Any) -> float:
     :param value: Value given by the user
     :return: ``value`` as a float
     """
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-        raise ValueError(f"{name} must be a float > 0, got {value!r}")
+    if not _is_real(value) or not math.isfinite(value) or not value > 0:
+        raise ValueError(f"{name} must be a finite float > 0, got {value!r}")
     return float(value)
+
+
+def check_non_negative_float(name: str, value: Any, meaning: str = "") -> float:
+    """
+    Check that ``value`` is a finite real number (not a bool) no smaller than zero.
+
+    :param name: Parameter name, used in the error message
+    :param value: Value given by the user
+    :param meaning: What the parameter is, added to the message in parentheses
+    :return: ``value`` as a float
+    """
+    if not _is_real(value) or not math.isfinite(value) or not value >= 0:
+        note = f" ({meaning})" if meaning else ""
+        raise ValueError(f"{name} must be a finite float >= 0{note}, got {value!r}")
+    return float(value)
+
+
+def check_cost_settings(cost_type: Any, cost_horizon: Any) -> tuple[str, str]:
+    """
+    Check the decision-cost settings and their combination.
+
+    ``cost_type="constant"`` (1 per decision) with ``cost_horizon="myopic"`` is refused: the myopic cost
+    advantage is then ``1 - C(s)``, a function of the state alone, whose expected gradient on the skip
+    head is zero, so the multiplier would climb for ever without moving the skip ratio. The authors'
+    constant cost works only with a cost critic that sums future decision costs (``"discounted"``).
+
+    :param cost_type: ``"ratio"`` or ``"constant"``
+    :param cost_horizon: ``"myopic"`` or ``"discounted"``
+    :return: ``(cost_type, cost_horizon)``
+    """
+    check_choice("cost_type", cost_type, COST_TYPES)
+    check_choice("cost_horizon", cost_horizon, COST_HORIZONS)
+    if cost_type == "constant" and cost_horizon == "myopic":
+        raise ValueError(
+            "cost_type='constant' with cost_horizon='myopic' gives a cost advantage 1 - C(s) that does not depend "
+            "on the skip length, so the constraint could not move the skip ratio: use cost_type='constant' with "
+            "cost_horizon='discounted' (the authors' form), or cost_type='ratio' (the default)"
+        )
+    return cost_type, cost_horizon
+
+
+def _is_real(value: Any) -> bool:
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
