@@ -5,6 +5,8 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.monitor import Monitor
 
 LAZYACT_INFO_KEY = "lazyact"
 
@@ -119,6 +121,8 @@ class LazyActWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.gamma = check_gamma(gamma)
         self.inner_action_space = env.action_space
         self.action_space = composite_action_space(env.action_space, self.max_skip)
+        # Whether a Monitor sits inside this wrapper (episode statistics in primitive steps and raw rewards)
+        self.monitor_inside = is_wrapped(env, Monitor)
 
     def decode_action(self, action: Any) -> tuple[int, Any]:
         """
