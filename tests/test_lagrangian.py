@@ -81,5 +81,5 @@ def test_pid_lagrangian():
     integral_only = PIDLagrangianCallback(target_skip_ratio=0.5, kp=0.0, ki=0.5, kd=0.0)
     for measured in (0.1, 0.3, 0.9, 0.2):
         assert integral_only.update_alpha(measured) == pytest.approx(plain.update_alpha(measured))
-    with pytest.raises(ValueError, match="kp must be a float >= 0"):
+    with pytest.raises(ValueError, match="kp must be a finite float >= 0"):
         PIDLagrangianCallback(0.5, kp=-1.0)

@@ -197,7 +197,7 @@ def test_heads_only_model_saves_and_loads(tmp_path):
             r"target_skip_ratio must be a float in .* = \[0, 0.9\) for max_skip=9, got 0.9",
         ),
         (dict(target_skip_ratio=-0.2), ValueError, r"target_skip_ratio.*got -0.2"),
-        (dict(alpha_lr=-0.1), ValueError, r"alpha_lr must be a float >= 0, got -0.1"),
+        (dict(alpha_lr=-0.1), ValueError, r"alpha_lr must be a finite float >= 0.*got -0.1"),
         (dict(alpha_update_interval=0), ValueError, r"alpha_update_interval must be an int >= 1.*got 0"),
         (dict(cost_type="per_step"), ValueError, r"cost_type must be one of \('ratio', 'constant'\), got 'per_step'"),
         (dict(cost_horizon="forever"), ValueError, r"cost_horizon must be one of"),
@@ -294,5 +294,5 @@ def test_skip_head_learning_rate_scale():
     assert all(g["lr"] == pytest.approx(1e-3) for g in groups if g is not skip_group)
     model.learn(100)
     assert skip_group["lr"] == pytest.approx(4e-3)
-    with pytest.raises(ValueError, match="skip_lr_scale must be a float > 0, got 0"):
+    with pytest.raises(ValueError, match="skip_lr_scale must be a finite float > 0, got 0"):
         LazyPPO("MlpPolicy", "CartPole-v1", skip_lr_scale=0)

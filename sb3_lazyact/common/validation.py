@@ -96,3 +96,56 @@ def check_cost_settings(cost_type: Any, cost_horizon: Any) -> tuple[str, str]:
 
 def _is_real(value: Any) -> bool:
     return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
+
+
+def check_ppo_arguments(
+    learning_rate: Any,
+    n_epochs: Any,
+    gae_lambda: Any,
+    clip_range: Any,
+    ent_coef: Any,
+    skip_ent_coef: Any,
+    vf_coef: Any,
+    cost_vf_coef: Any,
+    max_grad_norm: Any,
+    clip_range_vf: Any = None,
+    target_kl: Any = None,
+) -> None:
+    """
+    Check the PPO settings that LazyPPO and LazyMAPPO share, before any env or network is built, so that a
+    bad value fails at construction with its name instead of deep inside torch (``n_epochs=0`` would leave
+    ``train()`` without a loss, an infinite coefficient would turn the weights into NaN).
+
+    ``learning_rate``, ``clip_range`` and ``clip_range_vf`` may also be schedules (callables of the progress
+    remaining), which are not checked here.
+
+    :param learning_rate: Finite >= 0, or a schedule
+    :param n_epochs: int >= 1
+    :param gae_lambda: Float in [0, 1]
+    :param clip_range: Finite > 0, or a schedule
+    :param ent_coef: Finite >= 0
+    :param skip_ent_coef: Finite >= 0
+    :param vf_coef: Finite >= 0
+    :param cost_vf_coef: Finite >= 0
+    :param max_grad_norm: Finite > 0
+    :param clip_range_vf: None, finite > 0, or a schedule
+    :param target_kl: None or finite > 0
+    """
+    if not callable(learning_rate):
+        check_non_negative_float("learning_rate", learning_rate, "0 freezes the weights")
+    for name, value in (("clip_range", clip_range), ("clip_range_vf", clip_range_vf)):
+        if value is not None and not callable(value):
+            check_positive_float(name, value)
+    check_int_at_least("n_epochs", n_epochs, 1, "passes over each rollout")
+    if not _is_real(gae_lambda) or not 0.0 <= gae_lambda <= 1.0:
+        raise ValueError(f"gae_lambda must be a float in [0, 1], got {gae_lambda!r}")
+    for name, value in (
+        ("ent_coef", ent_coef),
+        ("skip_ent_coef", skip_ent_coef),
+        ("vf_coef", vf_coef),
+        ("cost_vf_coef", cost_vf_coef),
+    ):
+        check_non_negative_float(name, value, "a loss coefficient")
+    check_positive_float("max_grad_norm", max_grad_norm)
+    if target_kl is not None:
+        check_positive_float("target_kl", target_kl)

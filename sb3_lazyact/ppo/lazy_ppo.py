@@ -1,6 +1,10 @@
 """LazyPPO: PPO that learns when it may skip running its network (LazyAct, Zhang et al. 2025)."""
 
+import copy
+import os
+import pickle
 import warnings
+import zipfile
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -8,7 +12,13 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CallbackList,
+    ConvertCallback,
+    EvalCallback,
+    ProgressBarCallback,
+)
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
@@ -34,12 +44,12 @@ from sb3_lazyact.common.lagrangian import (
 from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.validation import (
-    COST_HORIZONS,
-    COST_TYPES,
     TRAINABLE_CHOICES,
     check_choice,
+    check_cost_settings,
     check_int_at_least,
     check_positive_float,
+    check_ppo_arguments,
 )
 from sb3_lazyact.common.wrappers import (
     LAZYACT_INFO_KEY,
@@ -175,11 +185,28 @@ class LazyPPO(OnPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        if env is None and _init_setup_model:
+            raise ValueError(
+                "env must be an env id, a gymnasium.Env or a LazyAct VecEnv, got None (env=None is only for "
+                "LazyPPO.load, which gives the model its env afterwards; to load without an env use LazyPPO.load(path))"
+            )
         self.max_skip = check_max_skip(max_skip)
         gamma = check_gamma(gamma)
-        self.cost_type = check_choice("cost_type", cost_type, COST_TYPES)
-        self.cost_horizon = check_choice("cost_horizon", cost_horizon, COST_HORIZONS)
+        self.cost_type, self.cost_horizon = check_cost_settings(cost_type, cost_horizon)
         self.trainable = check_choice("trainable", trainable, TRAINABLE_CHOICES)
+        check_ppo_arguments(
+            learning_rate=learning_rate,
+            n_epochs=n_epochs,
+            gae_lambda=gae_lambda,
+            clip_range=clip_range,
+            clip_range_vf=clip_range_vf,
+            ent_coef=ent_coef,
+            skip_ent_coef=skip_ent_coef,
+            vf_coef=vf_coef,
+            cost_vf_coef=cost_vf_coef,
+            max_grad_norm=max_grad_norm,
+            target_kl=target_kl,
+        )
         if lagrangian_callback is None:
             lagrangian_callback = make_lagrangian_callback(
                 target_skip_ratio,
@@ -194,7 +221,11 @@ class LazyPPO(OnPolicyAlgorithm):
             raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
         else:
             check_target_skip_ratio(lagrangian_callback.target_skip_ratio, self.max_skip)
-        check_int_at_least("batch_size", batch_size, 2)
+        # As in SB3's PPO: advantage normalisation needs two samples per mini-batch
+        if normalize_advantage:
+            check_int_at_least("batch_size", batch_size, 2, "decisions per mini-batch; 1 only with normalize_advantage=False")
+        else:
+            check_int_at_least("batch_size", batch_size, 1, "decisions per mini-batch")
         check_int_at_least("n_steps", n_steps, 1, "decisions per env per rollout")
         self.lagrangian_callback = lagrangian_callback
         self.skip_ent_coef = skip_ent_coef
@@ -300,6 +331,22 @@ class LazyPPO(OnPolicyAlgorithm):
             raise ValueError(
                 f"env is a {type(env).__name__} whose envs are not all LazyAct-wrapped: " + _unwrapped_description(env)
             )
+        monitor_inside = env.get_attr("monitor_inside")
+        monitored = env.env_is_wrapped(Monitor)
+        if any(is_monitored and not inside for is_monitored, inside in zip(monitored, monitor_inside, strict=True)):
+            raise ValueError(
+                "env has a Monitor outside its LazyActWrapper: its episode statistics would count decisions as "
+                "episode length and sum discounted decision rewards. Put the Monitor inside: "
+                "LazyActWrapper(Monitor(gym.make(env_id)), max_skip=..., gamma=...), as make_lazy_vec_env does"
+            )
+        if not any(monitored):
+            warnings.warn(
+                "env has no Monitor inside its LazyActWrapper, so rollout/ep_rew_mean and rollout/ep_len_mean will "
+                "not be logged; build it with sb3_lazyact.make_lazy_vec_env or wrap each env as "
+                "LazyActWrapper(Monitor(env), ...)",
+                UserWarning,
+                stacklevel=3,
+            )
         env_skips = env.get_attr("max_skip")
         if any(k != max_skip for k in env_skips):
             raise ValueError(
@@ -355,8 +402,6 @@ class LazyPPO(OnPolicyAlgorithm):
         self._apply_trainable()
         self.clip_range = FloatSchedule(self.clip_range)
         if self.clip_range_vf is not None:
-            if isinstance(self.clip_range_vf, (float, int)) and self.clip_range_vf <= 0:
-                raise ValueError(f"clip_range_vf must be positive or None, got {self.clip_range_vf}")
             self.clip_range_vf = FloatSchedule(self.clip_range_vf)
 
     def trainable_parameters(self) -> list[th.nn.Parameter]:
@@ -459,6 +504,7 @@ class LazyPPO(OnPolicyAlgorithm):
                 clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
 
             new_obs, rewards, dones, infos = env.step(clipped_actions)
+            check_finite_step(new_obs, rewards, self.num_timesteps)
             primitive_steps = np.array([info[LAZYACT_INFO_KEY]["steps"] for info in infos], dtype=np.int64)
             self.num_timesteps += int(primitive_steps.sum())
             self._num_decisions += env.num_envs
@@ -483,7 +529,9 @@ class LazyPPO(OnPolicyAlgorithm):
                     with th.no_grad():
                         terminal_value, terminal_cost_value = self.policy.predict_values_and_costs(terminal_obs)  # type: ignore[arg-type]
                     rewards[idx] += discounts[idx] * terminal_value[0].item()
-                    costs[idx] += discounts[idx] * terminal_cost_value[0].item()
+                    if self.cost_horizon == "discounted":
+                        # A myopic cost critic charges each decision only its own cost: nothing to bootstrap
+                        costs[idx] += discounts[idx] * terminal_cost_value[0].item()
 
             rollout_buffer.add(
                 self._last_obs,  # type: ignore[arg-type]
@@ -621,18 +669,61 @@ class LazyPPO(OnPolicyAlgorithm):
         self.logger.record("lazyact/cost_value_loss", np.mean(cost_value_losses))
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        callbacks: list[BaseCallback] = [self.lagrangian_callback]
+        user_callbacks: list[BaseCallback] = []
         if isinstance(callback, list):
-            callbacks.extend(callback)
+            user_callbacks.extend(callback)
         elif isinstance(callback, BaseCallback):
-            callbacks.append(callback)
+            user_callbacks.append(callback)
         elif callback is not None:
-            callbacks.append(ConvertCallback(callback))
+            user_callbacks.append(ConvertCallback(callback))
+        callbacks: list[BaseCallback] = [self.lagrangian_callback]
+        callbacks.extend(self._prepare_user_callbacks(user_callbacks))
         if progress_bar:
             callbacks.append(PrimitiveStepProgressBar())
         combined = CallbackList(callbacks)
         combined.init_callback(self)
         return combined
+
+    def _prepare_user_callbacks(self, callbacks: list[BaseCallback]) -> list[BaseCallback]:
+        """
+        Check the user's callbacks before training starts.
+
+        - The model's own multiplier (``model.lagrangian_callback``) always runs first; passed again (at the
+          top level or inside a ``CallbackList``) it is dropped there, so no decision is counted twice.
+          Another :class:`LagrangianCallback` is refused: the model has one multiplier.
+        - An ``EvalCallback`` whose ``eval_env`` is a ``DummyVecEnv`` of plain envs is re-built with each env
+          wrapped for LazyAct (``Monitor`` inside ``LazyActWrapper``, the model's ``max_skip`` and ``gamma``), as
+          LazyPPO wraps its own env; any other eval env must be a LazyAct VecEnv.
+
+        :param callbacks: The callbacks given to ``learn``
+        :return: The callbacks to run after the multiplier
+        """
+        kept = [callback for callback in callbacks if callback is not self.lagrangian_callback]
+        for callback in _walk_callbacks(kept):
+            if isinstance(callback, CallbackList):
+                callback.callbacks = [c for c in callback.callbacks if c is not self.lagrangian_callback]
+        for callback in _walk_callbacks(kept):
+            if isinstance(callback, LagrangianCallback):
+                raise ValueError(
+                    "callback includes a LagrangianCallback that is not the model's own multiplier: a LazyPPO has "
+                    "one, built from its arguments or given as LazyPPO(..., lagrangian_callback=...)"
+                )
+            elif isinstance(callback, EvalCallback):
+                callback.eval_env = self._lazy_eval_env(callback.eval_env)
+        return kept
+
+    def _lazy_eval_env(self, eval_env: VecEnv) -> VecEnv:
+        if isinstance(eval_env, DummyVecEnv) and not any(eval_env.env_is_wrapped(LazyActWrapper)):
+            wrapped = [
+                LazyActWrapper(env if is_wrapped(env, Monitor) else Monitor(env), max_skip=self.max_skip, gamma=self.gamma)
+                for env in eval_env.envs
+            ]
+            eval_env = DummyVecEnv([lambda env=env: env for env in wrapped])  # type: ignore[misc]
+        try:
+            self.check_lazy_vec_env(eval_env, self.max_skip, self.gamma)
+        except ValueError as error:
+            raise ValueError(f"EvalCallback's eval_env: {error}") from error
+        return eval_env
 
     def learn(
         self: SelfLazyPPO,
@@ -679,16 +770,16 @@ class LazyPPO(OnPolicyAlgorithm):
         :raises ValueError: for a file that is not a LazyPPO model (a plain PPO: use :meth:`from_ppo`), or an
             env whose ``max_skip``, ``gamma`` or spaces differ from the saved model's
         """
-        data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects, load_data=True)
-        if data is None or "max_skip" not in data or "lagrangian_callback" not in data:
-            policy_class = data.get("policy_class") if data else None
-            name = getattr(policy_class, "__name__", str(policy_class))
+        data = read_model_data(path, device=device, custom_objects=custom_objects)
+        if "max_skip" not in data or "lagrangian_callback" not in data:
             raise ValueError(
-                f"{path} is not a LazyPPO model (it has no max_skip; its policy is {name}). To start from a plain "
-                "PPO model, convert it with LazyPPO.from_ppo(path, env=..., max_skip=..., target_skip_ratio=...)"
+                f"{path} is not a LazyPPO model (it has no max_skip; its policy is {_policy_name(data)}). To start "
+                "from a plain PPO model, convert it with LazyPPO.from_ppo(path, env=..., max_skip=..., "
+                "target_skip_ratio=...)"
             )
         if env is not None:
-            env = cls.make_lazy_env(env, data["max_skip"], data["gamma"])
+            # Wrapped as SB3 wraps it (VecTransposeImage for channel-last images) before the spaces are compared
+            env = cls._wrap_env(cls.make_lazy_env(env, data["max_skip"], data["gamma"]), verbose=0)
             for name in ("observation_space", "action_space"):
                 if getattr(env, name) != data[name]:
                     raise ValueError(f"{name} mismatch: the saved model has {data[name]} but the env has {getattr(env, name)}")
@@ -725,9 +816,19 @@ class LazyPPO(OnPolicyAlgorithm):
         ``trainable="heads"`` then trains only ``skip_net``, ``action_net`` (and ``log_std``), ``value_net``
         and ``cost_value_net``; ``"all"`` trains everything.
 
-        PPO hyperparameters (gamma, gae_lambda, n_steps, batch_size, n_epochs, learning_rate, clip_range,
-        ent_coef, vf_coef, max_grad_norm) default to the PPO's; ``kwargs`` override them and pass any other
-        LazyPPO argument.
+        PPO hyperparameters (gamma, gae_lambda, n_epochs, learning_rate, clip_range, ent_coef, vf_coef,
+        max_grad_norm) default to the PPO's; ``kwargs`` override them and pass any other LazyPPO argument.
+        The PPO's ``n_steps`` counts primitive steps per env and rollout, LazyPPO's counts decisions, so they are
+        converted: ``n_steps = max(1, round(ppo.n_steps * (1 - target_skip_ratio)))`` decisions, which span about
+        the PPO's ``n_steps`` primitive steps once the policy skips at the target, and ``batch_size`` is scaled
+        by the same factor (at least 2), which keeps the PPO's number of mini-batches per epoch.
+
+        A PPO trained on a ``VecNormalize`` that normalises observations acts on normalised observations, so
+        its observation statistics are carried over: the LazyAct env is wrapped in
+        ``VecNormalize(norm_obs=True, norm_reward=False)`` with a copy of the PPO's ``obs_rms`` (or, if it is
+        already a ``VecNormalize``, the copy replaces its statistics). A PPO loaded from a path has no
+        ``VecNormalize`` (SB3 saves it separately): pass ``env=VecNormalize.load(stats_path,
+        make_lazy_vec_env(...))`` with ``norm_reward=False`` yourself.
 
         :param ppo_model: A PPO model or the path of its zip
         :param env: Env id, gymnasium env or LazyAct VecEnv (required when the PPO has no env)
@@ -739,6 +840,15 @@ class LazyPPO(OnPolicyAlgorithm):
         :return: The LazyPPO model
         """
         if isinstance(ppo_model, str) or hasattr(ppo_model, "__fspath__"):
+            data = read_model_data(ppo_model, device=device)
+            policy_class = data.get("policy_class")
+            if isinstance(policy_class, type) and issubclass(policy_class, LazyActorCriticPolicy):
+                raise ValueError(f"{ppo_model} is already a LazyPPO model: load it with LazyPPO.load({str(ppo_model)!r})")
+            if policy_class not in _PPO_TO_LAZY_POLICY:
+                raise ValueError(
+                    f"{ppo_model} is not a stable_baselines3 PPO model (its policy is {_policy_name(data)}); from_ppo "
+                    f"converts a PPO with one of {[c.__name__ for c in _PPO_TO_LAZY_POLICY]}"
+                )
             ppo_model = PPO.load(ppo_model, device=device)
         if not isinstance(ppo_model, PPO):
             raise TypeError(f"ppo_model must be a stable_baselines3 PPO (or the path of one), got {type(ppo_model).__name__}")
@@ -757,11 +867,13 @@ class LazyPPO(OnPolicyAlgorithm):
                     "the PPO model's env is a VecEnv of plain envs, which cannot be re-wrapped: pass env= "
                     "(an env id, a gymnasium env or sb3_lazyact.make_lazy_vec_env(...))"
                 )
+        # PPO's n_steps counts primitive steps, LazyPPO's decisions: at the target a decision spans 1 / (1 - eps)
+        decision_fraction = 1.0 - check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
         inherited = dict(
             gamma=ppo_model.gamma,
             gae_lambda=ppo_model.gae_lambda,
-            n_steps=ppo_model.n_steps,
-            batch_size=ppo_model.batch_size,
+            n_steps=max(1, round(ppo_model.n_steps * decision_fraction)),
+            batch_size=max(2, round(ppo_model.batch_size * decision_fraction)),
             n_epochs=ppo_model.n_epochs,
             learning_rate=ppo_model.learning_rate,
             clip_range=ppo_model.clip_range,
@@ -774,6 +886,9 @@ class LazyPPO(OnPolicyAlgorithm):
         policy_kwargs.update(inherited.pop("policy_kwargs", None) or {})
         policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
         policy_kwargs.setdefault("ortho_init", ppo_policy.ortho_init)
+        ppo_normalizer = ppo_model.get_vec_normalize_env()
+        if ppo_normalizer is not None and ppo_normalizer.norm_obs:
+            env = _carry_observation_statistics(ppo_normalizer, cls.make_lazy_env(env, max_skip, inherited["gamma"]))
         model = cls(
             policy_name,
             env,  # type: ignore[arg-type]
@@ -796,6 +911,89 @@ class LazyPPO(OnPolicyAlgorithm):
         copy_ppo_weights(ppo_policy, model.policy)
         model._apply_trainable()
         return model
+
+
+def read_model_data(
+    path: "str | os.PathLike[str]", device: th.device | str = "auto", custom_objects: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """
+    Read the ``data`` part of an SB3 model zip, with clear errors for a file that is missing or damaged.
+
+    :param path: Path of the zip (``.zip`` may be left out, as for SB3's ``load``)
+    :param device: Device to load the parameters on
+    :param custom_objects: As for SB3's ``load``
+    :return: The saved attributes
+    :raises FileNotFoundError: if there is no such file
+    :raises ValueError: naming the path, if the file is not a readable SB3 zip (truncated, cut or not a zip)
+    """
+    try:
+        data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects, load_data=True)
+    except FileNotFoundError:
+        raise
+    except (ValueError, RuntimeError, EOFError, KeyError, zipfile.BadZipFile, pickle.UnpicklingError) as error:
+        raise ValueError(
+            f"{path} is damaged or not an SB3 model zip ({type(error).__name__}: {error}); save the model again"
+        ) from error
+    if data is None:
+        raise ValueError(f"{path} is damaged or not an SB3 model zip: it has no 'data' entry; save the model again")
+    return data
+
+
+def _policy_name(data: dict[str, Any]) -> str:
+    policy_class = data.get("policy_class")
+    return getattr(policy_class, "__name__", str(policy_class))
+
+
+def _walk_callbacks(callbacks: list[BaseCallback]) -> list[BaseCallback]:
+    # The callbacks and, recursively, those inside CallbackLists and event callbacks (EvalCallback's children)
+    found = []
+    for callback in callbacks:
+        found.append(callback)
+        children = list(getattr(callback, "callbacks", []) or [])
+        for name in ("callback", "callback_on_new_best"):
+            child = getattr(callback, name, None)
+            if isinstance(child, BaseCallback):
+                children.append(child)
+        found.extend(_walk_callbacks(children))
+    return found
+
+
+def check_finite_step(observations: Any, rewards: np.ndarray, num_timesteps: int) -> None:
+    """
+    Refuse non-finite observations or rewards from the training env, before they reach the network (where
+    they would surface as torch's "invalid logits" error, far from their cause).
+
+    :param observations: The VecEnv's observations (array or dict of arrays)
+    :param rewards: The VecEnv's rewards
+    :param num_timesteps: Primitive steps so far, for the message
+    :raises ValueError: naming what was not finite and pointing at SB3's ``VecCheckNan``
+    """
+    arrays = observations.values() if isinstance(observations, dict) else [observations]
+    for name, values in [("observation", array) for array in arrays] + [("reward", rewards)]:
+        values = np.asarray(values)
+        if np.issubdtype(values.dtype, np.floating) and not np.all(np.isfinite(values)):
+            raise ValueError(
+                f"the env returned a non-finite {name} (NaN or inf) near primitive step {num_timesteps}. To find "
+                "the step and action that produced it, train on stable_baselines3.common.vec_env.VecCheckNan("
+                "make_lazy_vec_env(...), raise_exception=True)"
+            )
+
+
+def _carry_observation_statistics(ppo_normalizer: VecNormalize, env: VecEnv) -> VecNormalize:
+    # The PPO acts on normalised observations: give the lazy env the same normalisation (rewards unnormalised)
+    normalizer = unwrap_vec_wrapper(env, VecNormalize)
+    if not isinstance(normalizer, VecNormalize):
+        normalizer = VecNormalize(
+            env,
+            norm_obs=True,
+            norm_reward=False,
+            norm_obs_keys=ppo_normalizer.norm_obs_keys,
+            clip_obs=ppo_normalizer.clip_obs,
+            epsilon=ppo_normalizer.epsilon,
+        )
+        env = normalizer
+    normalizer.obs_rms = copy.deepcopy(ppo_normalizer.obs_rms)
+    return env  # type: ignore[return-value]
 
 
 def copy_ppo_weights(ppo_policy: ActorCriticPolicy, lazy_policy: LazyActorCriticPolicy) -> None:
