@@ -167,11 +167,12 @@ def test_queue_semantics_count_actor_rows():
     assert rows == [3, 3, 3]
     assert model.num_decisions == 9
     data = model.rollout_buffer.data
-    # steps 0 and 3 give full decisions of 3 steps; the one at step 6 is cut short by the end of the rollout
+    # steps 0 and 3 give full decisions of 3 steps; the one made at step 6 is still pending at the rollout's end:
+    # it carries over to the next rollout instead of being cut short
     assert (
-        sorted(zip(data["start_times"].tolist(), data["primitive_steps"].tolist(), strict=True))
-        == [(0, 3)] * 3 + [(3, 3)] * 3 + [(6, 1)] * 3
+        sorted(zip(data["start_times"].tolist(), data["primitive_steps"].tolist(), strict=True)) == [(0, 3)] * 3 + [(3, 3)] * 3
     )
+    assert all(pending.start_time == 6 and pending.steps == 1 for pending in model._pending[0].values())
     # the env saw the same action on the three steps of each decision
     env = model.env.envs[0]
     for agent in env.possible_agents:
@@ -463,6 +464,7 @@ def test_options_pid_constant_cost_and_skip_learning_rate(tmp_path):
         alpha_kp=2.0,
         alpha_update_interval=1,
         cost_type="constant",
+        cost_horizon="discounted",
         skip_lr_scale=5.0,
         learning_rate=1e-3,
     )

@@ -24,6 +24,29 @@ class MAPPOSamples(NamedTuple):
     cost_returns: th.Tensor
 
 
+def stack_masks(masks: list[np.ndarray | None]) -> np.ndarray | None:
+    """
+    The action masks of a rollout's decisions as one array. A decision made without a mask was made with every
+    action allowed (the actor's unmasked distribution is the one under an all-true mask), so when any decision
+    has a mask the others get an all-true one: training then evaluates every decision under the mask it was
+    acted with, whether the env gave masks on every step or only on some.
+
+    :param masks: The mask of each decision (``(n_actions,)`` booleans), or None where it had none
+    :return: ``(n_decisions, n_actions)`` booleans, or None if no decision has a mask
+    :raises ValueError: if the masks do not all have the same shape
+    """
+    present = [np.asarray(mask, dtype=bool) for mask in masks if mask is not None]
+    if not present:
+        return None
+    shape = present[0].shape
+    shapes = {mask.shape for mask in present}
+    if len(shapes) > 1:
+        raise ValueError(
+            f"action masks must all have the shape of the Discrete action space, got masks of shapes {sorted(shapes)}"
+        )
+    return np.stack([np.ones(shape, dtype=bool) if mask is None else np.asarray(mask, dtype=bool) for mask in masks])
+
+
 class MAPPODecisionBuffer:
     """
     The decisions of one rollout. Each agent of each env is its own stream of semi-MDP decisions (its action
@@ -34,6 +57,12 @@ class MAPPODecisionBuffer:
     V and C (real, not normalised, values) at the decision state, the reward ``sum_i gamma^i r_i`` over its n
     primitive steps (plus ``gamma^n V(s_end)`` if the episode was truncated), its cost, ``gamma^n`` and n,
     whether it ended the agent's episode (``done``) and whether it started one (``episode_start``).
+
+    A decision is stored when it finishes, which can be a later rollout than the one it started in (pending
+    decisions carry over from one rollout to the next, see :class:`sb3_lazyact.mappo.LazyMAPPO`); a stream's
+    decisions are put in the order of their ``start_time`` (the env's primitive-step count when they were made)
+    before GAE. A stream whose agent is alive at the end of the rollout needs :meth:`set_last_values`: V and C
+    of the start state of its next decision (the one in flight, if any).
 
     Only the decisions of live agents are stored: an agent that died (terminated) mid-episode has a last decision
     with ``done=True`` and no decision after it until its env resets, so it is out of every loss from then on.
@@ -119,7 +148,9 @@ class MAPPODecisionBuffer:
 
     def set_last_values(self, env_index: int, agent_index: int, value: float, cost_value: float) -> None:
         """
-        V and C of the state a stream stands in at the end of the rollout (its agent alive, its episode going on).
+        V and C that the GAE of a stream bootstraps with at the end of the rollout (its agent alive, its episode
+        going on): those of the start state of the stream's next decision, i.e. of the decision in flight (pending,
+        to be stored in a later rollout) if there is one, else of the state the agent stands in.
 
         :param env_index: The env
         :param agent_index: The agent
@@ -141,8 +172,9 @@ class MAPPODecisionBuffer:
         data["observations"] = data["observations"].astype(np.float32).reshape(len(data["rewards"]), -1)
         data["critic_inputs"] = data["critic_inputs"].astype(np.float32).reshape(len(data["rewards"]), -1)
         data["actions"] = data["actions"].reshape(len(data["rewards"]), -1)
-        if rows["masks"] and rows["masks"][0] is not None:
-            data["masks"] = np.asarray(rows["masks"], dtype=bool)
+        masks = stack_masks(rows["masks"])
+        if masks is not None:
+            data["masks"] = masks
         self.data = data
 
     def compute_returns_and_advantage(self, myopic_cost: bool = True) -> None:
@@ -162,6 +194,7 @@ class MAPPODecisionBuffer:
             streams.setdefault(key, []).append(row)
         for key, rows_list in streams.items():
             rows = np.asarray(rows_list)
+            rows = rows[np.argsort(data["start_times"][rows], kind="stable")]
             last_done = bool(data["dones"][rows[-1]])
             if not last_done and key not in self.last_values:
                 raise RuntimeError(f"stream {key} ends mid-episode without a last value")

@@ -1,6 +1,8 @@
 """LazyMAPPO: parameter-shared MAPPO whose agents learn when they may skip running their network."""
 
+import os
 import time
+import zipfile
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,22 +17,24 @@ from stable_baselines3.common.utils import explained_variance, safe_mean
 from torch.nn import functional as F
 
 from sb3_lazyact.common.lagrangian import (
+    LagrangianCallback,
+    PIDLagrangianCallback,
     make_lagrangian_callback,
     skip_ratio,
 )
 from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
 from sb3_lazyact.common.validation import (
-    COST_HORIZONS,
-    COST_TYPES,
     TRAINABLE_CHOICES,
     check_choice,
+    check_cost_settings,
     check_int_at_least,
+    check_non_negative_float,
     check_positive_float,
 )
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
 from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
-from sb3_lazyact.mappo.vec_env import ParallelEnvPool
+from sb3_lazyact.mappo.vec_env import ParallelEnvPool, check_env_fn
 
 SelfLazyMAPPO = TypeVar("SelfLazyMAPPO", bound="LazyMAPPO")
 
@@ -52,6 +56,124 @@ INHERITED_ARGUMENTS = (
     "use_agent_id",
     "seed",
 )
+
+# What LazyMAPPO.save writes ("spaces" is optional: files from before it was added lack it)
+SAVED_KEYS = (
+    "policy_class",
+    "init_kwargs",
+    "policy",
+    "optimizer",
+    "lagrangian",
+    "value_normalizer",
+    "num_timesteps",
+    "num_decisions",
+    "n_gradient_steps",
+    "n_updates",
+)
+
+# Attributes of a saved multiplier that are settings (constructor arguments), not state: on load, arguments given
+# to LazyMAPPO.load override them while alpha, the counters and the measurement window are restored
+MULTIPLIER_SETTINGS = ("target_skip_ratio", "alpha_lr", "update_interval", "kp", "kd")
+
+
+def check_unit_interval(name: str, value: Any) -> float:
+    """
+    Check that ``value`` is a real number (not a bool) in ``[0, 1]``.
+
+    :param name: Parameter name, used in the error message
+    :param value: Value given by the user
+    :return: ``value`` as a float
+    """
+    real = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    if not real or not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be a float in [0, 1], got {value!r}")
+    return float(value)
+
+
+def read_saved_model(path: str, device: th.device | str = "cpu") -> dict[str, Any]:
+    """
+    Read what :meth:`LazyMAPPO.save` wrote, refusing anything else with an error that says what the file is.
+
+    :param path: File path
+    :param device: Torch device to map the tensors to
+    :return: The saved dict
+    :raises FileNotFoundError: if there is no file at ``path``
+    :raises ValueError: if the file is not a LazyMAPPO file (an SB3 zip such as a LazyPPO model, a file
+        ``torch.load`` cannot read, or a dict without LazyMAPPO's keys)
+    """
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no LazyMAPPO file at {path!r}: give the path that LazyMAPPO.save(path) wrote")
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+        if "data" in names and ("policy.pth" in names or "_stable_baselines3_version" in names):
+            raise ValueError(
+                f"{path!r} is not a LazyMAPPO file: it looks like an SB3 model zip (e.g. a LazyPPO model saved with "
+                "model.save); load it with LazyPPO.load(path) (or the SB3 class that saved it), and LazyMAPPO models "
+                "with LazyMAPPO.load"
+            )
+    try:
+        data = th.load(path, map_location=device, weights_only=False)
+    except OSError:
+        raise
+    except Exception as error:
+        raise ValueError(
+            f"{path!r} is not a LazyMAPPO file (LazyMAPPO.save writes a torch.save dict): torch.load failed with "
+            f"{type(error).__name__}: {error}"
+        ) from error
+    if not isinstance(data, dict):
+        raise ValueError(
+            f"{path!r} is not a LazyMAPPO file: it holds a {type(data).__name__}, LazyMAPPO.save writes a dict with "
+            f"the keys {list(SAVED_KEYS)}"
+        )
+    missing = [key for key in SAVED_KEYS if key not in data]
+    if missing:
+        raise ValueError(
+            f"{path!r} is not a LazyMAPPO file: its dict lacks the keys {missing} (it has {sorted(map(str, data))}); "
+            "load a file written by LazyMAPPO.save"
+        )
+    return data
+
+
+def restore_multiplier_state(
+    callback: LagrangianCallback,
+    saved_state: dict[str, Any],
+    gradient_steps: int,
+    restart_alpha: float | None = None,
+) -> None:
+    """
+    Give a freshly built multiplier the saved state (alpha, the PID terms, the counters and the measurement
+    window) while keeping its own settings (target, step size, interval, gains: those the model was built with,
+    which may override the saved ones).
+
+    A plain multiplier loaded as a PID one starts its integral term at the saved alpha (and without a previous
+    error); a PID one loaded as plain keeps its alpha. When the interval changes, the count of adjustments is
+    rebased to ``gradient_steps // update_interval`` so that the next adjustment falls at the next multiple of the
+    new interval (the old count would otherwise make the callback apply many adjustments at once, or none for a
+    long time).
+
+    :param callback: The multiplier of the loaded model
+    :param saved_state: ``__getstate__()`` of the saved multiplier
+    :param gradient_steps: Gradient steps of the loaded model so far
+    :param restart_alpha: If given (``initial_alpha`` passed to ``load``), alpha (and a PID's integral term)
+        restarts at this value
+    """
+    state = {name: value for name, value in saved_state.items() if name not in MULTIPLIER_SETTINGS}
+    pid = isinstance(callback, PIDLagrangianCallback)
+    if pid and "integral" not in state:
+        state["integral"] = float(state.get("alpha", callback.alpha))
+        state["previous_error"] = None
+    if not pid:
+        state.pop("integral", None)
+        state.pop("previous_error", None)
+    interval_changed = saved_state.get("update_interval", callback.update_interval) != callback.update_interval
+    callback.__setstate__(state)
+    if interval_changed:
+        callback.n_adjustments = gradient_steps // callback.update_interval
+    if restart_alpha is not None:
+        callback.alpha = float(restart_alpha)
+        if pid:
+            callback.integral = float(restart_alpha)
 
 
 @dataclass
@@ -99,18 +221,24 @@ class LazyMAPPO:
     slot of the fallback global state is zero; an env is reset when all its agents are done. Agents that
     *appear* mid-episode are not supported (a ``RuntimeError`` says so).
 
-    Centralised critic input, per agent: ``[agent observation, global state, fraction of the env's possible
-    agents whose queue is non-empty, onehot(agent) if use_agent_id]``; the global state is ``env.state()``
-    where the env has one, else all agents' observations concatenated in ``possible_agents`` order (zeros for
-    dead agents). Value normalisation (``normalize_value``, MAPPO's ValueNorm) keeps a running mean / std of
+    Centralised critic input, per agent: ``[agent observation, global state, skipping fraction, onehot(agent) if
+    use_agent_id]``; the global state is ``env.state()`` where the env has one, else all agents' observations
+    concatenated in ``possible_agents`` order (zeros for dead agents). The skipping fraction is the fraction of the
+    env's possible agents whose action queue is non-empty at the primitive step at which the row is evaluated,
+    counted before this step's deciders choose (a queue that ran out, was cut by a mask or ended with its agent's
+    episode does not count); the same definition serves the rows of decisions, of truncation bootstraps and of
+    the rollout's end. Value normalisation (``normalize_value``, MAPPO's ValueNorm) keeps a running mean / std of
     the reward returns and trains V on normalised targets.
 
     Units: ``total_timesteps`` and ``num_timesteps`` count primitive steps of the vectorised env (one step of
     each env copy counts 1, whatever its number of agents); ``n_steps`` is the rollout length in primitive
-    steps per env. ``num_decisions`` counts agent decisions (actor inference rows). At the end of a rollout
-    the pending queues are cleared, so a decision there is cut short (recorded with the steps it ran,
-    bootstrapped with V of the state reached); with ``n_steps`` much larger than ``max_skip`` this is rare.
-    ``rollout/ep_rew_mean`` is the episode reward summed over the agents.
+    steps per env. ``num_decisions`` counts agent decisions (actor inference rows). Decisions still pending at
+    the end of a rollout are not cut: their queues carry over into the next rollout, as in deployment, and each
+    is recorded (with the log-probabilities and values of the policy that made it) in the rollout in which it
+    finishes. A rollout's GAE bootstraps each live agent's stream with the value of the start state of its next
+    decision: the stored V and C of the decision in flight if there is one, else V and C of the state the agent
+    stands in. A decision is thus recorded with fewer steps than it planned only when its episode ends or a mask
+    rules its action out. ``rollout/ep_rew_mean`` is the episode reward summed over the agents.
 
     :param policy: ``"MlpPolicy"`` or a :class:`sb3_lazyact.mappo.policies.LazyMAPPOPolicy` subclass
     :param env_fn: Returns a new PettingZoo ParallelEnv
@@ -186,8 +314,24 @@ class LazyMAPPO:
         seed: int | None = None,
         device: th.device | str = "cpu",
     ) -> None:
+        # Every argument is checked before an env is built
+        check_env_fn(env_fn)
         self.max_skip = check_max_skip(max_skip)
         self.gamma = check_gamma(gamma)
+        check_int_at_least("n_envs", n_envs, 1, "env copies")
+        check_int_at_least("n_steps", n_steps, 1, "primitive steps per env per rollout")
+        check_int_at_least("batch_size", batch_size, 2)
+        check_int_at_least("n_epochs", n_epochs, 1, "PPO epochs per rollout")
+        for name, value in (("learning_rate", learning_rate), ("clip_range", clip_range), ("max_grad_norm", max_grad_norm)):
+            check_positive_float(name, value)
+        for name, value in (
+            ("ent_coef", ent_coef),
+            ("skip_ent_coef", skip_ent_coef),
+            ("vf_coef", vf_coef),
+            ("cost_vf_coef", cost_vf_coef),
+        ):
+            check_non_negative_float(name, value, "a loss coefficient")
+        check_unit_interval("gae_lambda", gae_lambda)
         self.lagrangian_callback = make_lagrangian_callback(
             target_skip_ratio,
             self.max_skip,
@@ -197,11 +341,8 @@ class LazyMAPPO:
             alpha_kp=alpha_kp,
             alpha_kd=alpha_kd,
         )
-        self.cost_horizon = check_choice("cost_horizon", cost_horizon, COST_HORIZONS)
-        self.cost_type = check_choice("cost_type", cost_type, COST_TYPES)
+        self.cost_type, self.cost_horizon = check_cost_settings(cost_type, cost_horizon)
         self.skip_lr_scale = check_positive_float("skip_lr_scale", skip_lr_scale)
-        check_int_at_least("n_steps", n_steps, 1, "primitive steps per env per rollout")
-        check_int_at_least("batch_size", batch_size, 2)
         self.trainable = check_choice("trainable", trainable, TRAINABLE_CHOICES)
         if isinstance(policy, str):
             if policy != "MlpPolicy":
@@ -436,6 +577,21 @@ class LazyMAPPO:
         return self._real_values(values), cost_values.cpu().numpy().astype(np.float64)
 
     def _skipping_fraction(self, env_idx: int) -> float:
+        """
+        The critic's "fraction of agents currently skipping", the one definition used for every critic row (at a
+        decision, at a truncation's bootstrap and at a rollout's end): the fraction of the env's possible agents
+        whose action queue is non-empty at the primitive step at which the row is evaluated, counted before this
+        step's deciders choose. A queue that the step's end empties (its decision ran its planned steps, or the
+        agent's episode ended) or that a mask cuts does not count.
+
+        ``self._pending[env_idx]`` holds exactly those queues wherever this is called: a decision leaves it when
+        its queue runs out, when its agent's episode ends (truncated decisions are taken out before their
+        bootstrap rows are built) or when the env's mask rules its action out, and the deciders of a step enter
+        it only after their rows are built.
+
+        :param env_idx: Which env
+        :return: The fraction, in ``[0, 1]``
+        """
         return len(self._pending[env_idx]) / self.env.n_agents
 
     def _critic_row(self, env_idx: int, agent: str, state: np.ndarray, fraction: float) -> np.ndarray:
@@ -464,7 +620,21 @@ class LazyMAPPO:
 
     def _finish(self, env_idx: int, agent: str, done: bool, bootstrap: tuple[float, float] | None = None) -> None:
         """Record an agent's pending decision in the buffer and clear its queue."""
-        pending = self._pending[env_idx].pop(agent)
+        self._record(env_idx, agent, self._pending[env_idx].pop(agent), done, bootstrap)
+
+    def _record(
+        self, env_idx: int, agent: str, pending: PendingDecision, done: bool, bootstrap: tuple[float, float] | None = None
+    ) -> None:
+        """
+        Store a finished decision.
+
+        :param env_idx: Its env
+        :param agent: Its agent
+        :param pending: The decision (already out of the agent's queue)
+        :param done: Whether it ended the agent's episode
+        :param bootstrap: ``(V, C)`` of the state reached, added with ``gamma^n`` at a truncation (C only with
+            ``cost_horizon="discounted"``)
+        """
         reward = pending.reward
         cost = 1.0 - (1.0 - self.target_skip_ratio) * pending.steps if self.cost_type == "ratio" else 1.0
         if bootstrap is not None:
@@ -543,8 +713,18 @@ class LazyMAPPO:
             self._episode_start[env_idx][agent] = False
         self._num_decisions += len(deciders)
 
+    def _cut_unavailable(self, env_idx: int) -> None:
+        """End the pending decisions whose queued action the env's latest action mask rules out."""
+        for agent in list(self._pending[env_idx]):
+            if self._queued_action_unavailable(env_idx, agent, self._pending[env_idx][agent]):
+                self._finish(env_idx, agent, done=False)
+
     def _step_env(self, env_idx: int) -> None:
-        """One primitive step of one env: every live agent takes the first action of its queue."""
+        """
+        One primitive step of one env: every live agent takes the first action of its queue. Afterwards the queues
+        that ran out, the decisions of agents whose episode ended and those whose queued action the new mask rules
+        out are recorded, so that ``self._pending`` holds the non-empty queues (see :meth:`_skipping_fraction`).
+        """
         alive = [a for a in self.env.possible_agents if a in self.env.alive[env_idx]]
         actions = {agent: self._pending[env_idx][agent].env_action for agent in alive}
         _, rewards, terminations, truncations, _ = self.env.step(env_idx, actions)
@@ -566,14 +746,18 @@ class LazyMAPPO:
                 truncated.append(agent)
             elif pending.steps >= pending.planned_steps:
                 self._finish(env_idx, agent, done=False)
+        # A truncated agent's queue ends with its episode: out of the pending ones before the bootstrap rows
+        truncated_decisions = [self._pending[env_idx].pop(agent) for agent in truncated]
+        self._cut_unavailable(env_idx)
         if truncated:
             # Bootstrap with V of the state the truncated agents stand in: gamma^n V(s_end)
             state = self.env.global_state(env_idx)
-            fraction = (len(self._pending[env_idx]) - len(truncated)) / self.env.n_agents
+            fraction = self._skipping_fraction(env_idx)
             rows = np.stack([self._critic_row(env_idx, agent, state, fraction) for agent in truncated])
             values, cost_values = self._critic_values(rows)
-            for row, agent in enumerate(truncated):
-                self._finish(env_idx, agent, done=True, bootstrap=(float(values[row]), float(cost_values[row])))
+            for row, (agent, pending) in enumerate(zip(truncated, truncated_decisions, strict=True)):
+                bootstrap = (float(values[row]), float(cost_values[row]))
+                self._record(env_idx, agent, pending, done=True, bootstrap=bootstrap)
                 finished.append(agent)
         for agent in finished:
             self.env.mark_dead(env_idx, agent)
@@ -582,17 +766,28 @@ class LazyMAPPO:
             self._reset_env(env_idx)
 
     def _flush(self) -> None:
-        """End of rollout: cut the pending decisions short and give every live agent's stream its last values."""
-        for env_idx in range(self.n_envs):
-            for agent in list(self._pending[env_idx]):
-                self._finish(env_idx, agent, done=False)
+        """
+        End of rollout: give every live agent's stream the values its GAE bootstraps with, those of the start state
+        of its next decision. Pending decisions are not cut: they carry over to the next rollout, where they are
+        recorded when they finish. An agent with a decision in flight gets that decision's stored V and C (its next
+        decision started there); an agent without one decides at the next step, in the state it stands in now, and
+        gets V and C of it.
+        """
         rows, keys = [], []
         for env_idx in range(self.n_envs):
-            state = self.env.global_state(env_idx)
+            state: np.ndarray | None = None
             for agent in self.env.possible_agents:
-                if agent in self.env.alive[env_idx]:
-                    rows.append(self._critic_row(env_idx, agent, state, 0.0))
-                    keys.append((env_idx, self.env.agent_index[agent]))
+                if agent not in self.env.alive[env_idx]:
+                    continue
+                agent_idx = self.env.agent_index[agent]
+                pending = self._pending[env_idx].get(agent)
+                if pending is not None:
+                    self.rollout_buffer.set_last_values(env_idx, agent_idx, pending.value, pending.cost_value)
+                    continue
+                if state is None:
+                    state = self.env.global_state(env_idx)
+                rows.append(self._critic_row(env_idx, agent, state, self._skipping_fraction(env_idx)))
+                keys.append((env_idx, agent_idx))
         if rows:
             values, cost_values = self._critic_values(np.stack(rows))
             for (env_idx, agent_idx), value, cost_value in zip(keys, values, cost_values, strict=True):
@@ -605,10 +800,6 @@ class LazyMAPPO:
         self.rollout_buffer.reset()
         self.lagrangian_callback.maybe_update(self._n_gradient_steps)
         for _ in range(self.n_steps):
-            for env_idx in range(self.n_envs):
-                for agent in list(self._pending[env_idx]):
-                    if self._queued_action_unavailable(env_idx, agent, self._pending[env_idx][agent]):
-                        self._finish(env_idx, agent, done=False)
             self._decide()
             for env_idx in range(self.n_envs):
                 self._step_env(env_idx)
@@ -777,13 +968,22 @@ class LazyMAPPO:
         """
         Load a model saved with :meth:`save` (``torch.load`` with ``weights_only=False``: load only files you trust).
 
+        Arguments in ``kwargs`` override the saved ones, and the model, its multiplier and ``_init_kwargs`` all
+        take them: the multiplier's state (alpha, the PID terms, its counters and measurement window) is restored,
+        its settings (``target_skip_ratio``, ``alpha_lr``, ``alpha_update_interval``, ``alpha_kp``, ``alpha_kd``)
+        are the given ones (see :func:`restore_multiplier_state`); ``initial_alpha`` restarts alpha at that value;
+        ``learning_rate`` and ``skip_lr_scale`` set the restored optimiser's learning rates.
+
         :param path: File path
         :param env_fn: Returns a new ParallelEnv (the same kind as in training)
         :param device: Torch device
-        :param kwargs: Constructor arguments to override (e.g. ``n_envs``)
+        :param kwargs: Constructor arguments to override (e.g. ``n_envs``, ``target_skip_ratio``)
         :return: The model
+        :raises FileNotFoundError: if there is no file at ``path``
+        :raises ValueError: if the file is not a LazyMAPPO file, or the env does not match the saved model
         """
-        data = th.load(path, map_location=device, weights_only=False)
+        path = os.fspath(path)
+        data = read_saved_model(path, device)
         init_kwargs = dict(data["init_kwargs"])
         init_kwargs.update(kwargs)
         model = cls(data["policy_class"], env_fn, device=device, **init_kwargs)
@@ -793,7 +993,16 @@ class LazyMAPPO:
             raise ValueError(f"env mismatch: the model in {path} was saved with {differences}")
         model.policy.load_state_dict(data["policy"])
         model.optimizer.load_state_dict(data["optimizer"])
-        model.lagrangian_callback.__setstate__(data["lagrangian"])
+        # load_state_dict brings back the saved learning rates: the model's own (possibly overridden) ones apply
+        learning_rate = float(model.learning_rate)
+        for group, lr in zip(model.optimizer.param_groups, (learning_rate, learning_rate * model.skip_lr_scale), strict=True):
+            group["lr"] = lr
+        restore_multiplier_state(
+            model.lagrangian_callback,
+            data["lagrangian"],
+            int(data["n_gradient_steps"]),
+            restart_alpha=kwargs.get("initial_alpha"),
+        )
         mean, var, count = data["value_normalizer"]
         model.value_normalizer.mean, model.value_normalizer.var, model.value_normalizer.count = mean, var, count
         model.num_timesteps = data["num_timesteps"]

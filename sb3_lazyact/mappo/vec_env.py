@@ -12,6 +12,24 @@ from sb3_lazyact.common.validation import check_int_at_least
 ACTION_MASK_KEY = "action_mask"
 
 
+def check_env_fn(env_fn: Any) -> Callable[[], Any]:
+    """
+    Check that ``env_fn`` is a function (or class) that returns a new env, not an env instance.
+
+    :param env_fn: What the user passed as ``env_fn``
+    :return: ``env_fn``
+    :raises TypeError: if ``env_fn`` is an env, or anything else that cannot be called
+    """
+    if isinstance(env_fn, (ParallelEnv, AECEnv)) or not callable(env_fn):
+        kind = "an env instance" if isinstance(env_fn, (ParallelEnv, AECEnv)) else "not callable"
+        raise TypeError(
+            f"env_fn must be a function that returns a new PettingZoo ParallelEnv (it is called once per env copy), "
+            f"got {type(env_fn).__name__} ({kind}); pass e.g. env_fn=lambda: simple_spread_v3.parallel_env(N=3) "
+            "instead of the env itself"
+        )
+    return env_fn
+
+
 def check_parallel_env(env: Any) -> ParallelEnv:
     """
     Check that ``env`` is a PettingZoo ParallelEnv whose possible agents all share one observation space and
@@ -28,7 +46,10 @@ def check_parallel_env(env: Any) -> ParallelEnv:
             "with pettingzoo.utils.conversions.aec_to_parallel(env), or use the env's parallel_env() constructor"
         )
     if not isinstance(env, ParallelEnv):
-        raise TypeError(f"env_fn must return a PettingZoo ParallelEnv, got {type(env).__name__}")
+        raise TypeError(
+            f"env_fn must return a PettingZoo ParallelEnv, env_fn() returned {type(env).__name__}; make env_fn return "
+            "a new ParallelEnv each call, e.g. env_fn=lambda: simple_spread_v3.parallel_env(N=3)"
+        )
     agents = list(env.possible_agents)
     if not agents:
         raise ValueError("the ParallelEnv has no possible_agents")
@@ -82,6 +103,7 @@ class ParallelEnvPool:
 
     def __init__(self, env_fn: Callable[[], Any], n_envs: int) -> None:
         check_int_at_least("n_envs", n_envs, 1)
+        check_env_fn(env_fn)
         self.envs: list[ParallelEnv] = [check_parallel_env(env_fn()) for _ in range(n_envs)]
         first = self.envs[0]
         self.possible_agents: list[str] = list(first.possible_agents)
