@@ -8,6 +8,7 @@ import argparse
 import ast
 import pickle
 import sys
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -24,8 +25,48 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    # seeds: gymnasium and numpy refuse negative ones, so refuse them before any work
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an int >= 0, got {text!r}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite float, got {text!r}")
+    return value
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split())
+
+
+# What SB3's loading raises besides ValueError / FileNotFoundError on a damaged zip: torch's reader (RuntimeError),
+# its own asserts ("No data found in the saved file"), pickled parts, a truncated archive
+DAMAGED_ZIP_ERRORS = (RuntimeError, AssertionError, KeyError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile)
+
+
 class CommandError(Exception):
     """A user error of the command line: printed without a traceback, exit status 2."""
+
+
+def _load_error(flag: str, path: str, error: BaseException) -> CommandError:
+    # one line naming the flag and the path, whatever the loader's message says
+    message = _one_line(error)
+    if isinstance(error, DAMAGED_ZIP_ERRORS):
+        message = f"{path} is damaged or not an SB3 model zip ({type(error).__name__}: {message}); save the model again"
+    if path in message:
+        return CommandError(message if flag == "MODEL" else f"{flag}: {message}")
+    return CommandError(f"{flag} {path}: {message}")
 
 
 def _existing_zip(path: str, what: str) -> str:
@@ -79,8 +120,8 @@ def run_eval(args: argparse.Namespace) -> str:
 
     try:
         model = LazyPPO.load(_existing_zip(args.model, "MODEL"), device="cpu")
-    except ValueError as error:
-        raise CommandError(str(error)) from error
+    except (ValueError, FileNotFoundError, *DAMAGED_ZIP_ERRORS) as error:  # not a zip, not a LazyPPO model, damaged
+        raise _load_error("MODEL", args.model, error) from error
     baseline = None
     if args.baseline is not None:
         from stable_baselines3.common.save_util import load_from_zip_file
@@ -91,8 +132,8 @@ def run_eval(args: argparse.Namespace) -> str:
             if data is not None and "max_skip" in data:
                 raise CommandError(f"--baseline must be a plain PPO model, {args.baseline} is a LazyPPO model")
             baseline = PPO.load(path, device="cpu")
-        except ValueError as error:  # not a zip file, or not an SB3 model
-            raise CommandError(f"--baseline: {error}") from error
+        except (ValueError, FileNotFoundError, *DAMAGED_ZIP_ERRORS) as error:  # not a zip, not an SB3 model, damaged
+            raise _load_error("--baseline", args.baseline, error) from error
 
     suffix = " (int8)" if args.quantize else ""
     options = dict(n_eval_episodes=args.episodes, deterministic=not args.stochastic, quantize=args.quantize)
@@ -113,17 +154,29 @@ def run_eval(args: argparse.Namespace) -> str:
         format_evaluation_table(rows),
     ]
     if baseline is not None:
-        lazy, ppo = rows[0][1], rows[1][1]
-        flops_ratio = lazy["flops"] / ppo["flops"]
-        time_ratio = lazy["inference_seconds"] / ppo["inference_seconds"] if ppo["inference_seconds"] > 0 else float("nan")
-        lines += [
-            "",
-            f"LazyPPO / PPO: FLOPs {flops_ratio:.3f}, inference time {time_ratio:.3f} "
-            f"(physical limit 1 - SR = {1.0 - lazy['skip_ratio']:.3f} at equal episode lengths)",
-        ]
+        lines += ["", format_per_step_comparison(rows[0][1], rows[1][1])]
     if args.quantize:
         lines += ["", "FLOPs are those of the float model: torch.utils.flop_counter does not count int8 kernels."]
     return "\n".join(lines)
+
+
+def format_per_step_comparison(lazy: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """
+    The line comparing a LazyPPO evaluation with a PPO one: FLOPs and inference time per primitive step (totals
+    over episodes of different lengths would make a policy that fails sooner look cheaper).
+
+    :param lazy: ``evaluate_lazy_policy`` result of the LazyPPO
+    :param baseline: ``evaluate_lazy_policy`` result of the PPO
+    :return: The line
+    """
+    from sb3_lazyact.common.evaluation import per_step_ratio
+
+    flops_ratio = per_step_ratio(lazy, baseline, "flops")
+    time_ratio = per_step_ratio(lazy, baseline, "inference_seconds")
+    return (
+        f"LazyPPO / PPO per primitive step: FLOPs {flops_ratio:.3f}, inference time {time_ratio:.3f} "
+        f"(physical limit 1 - SR = {1.0 - lazy['skip_ratio']:.3f})"
+    )
 
 
 def _env_kwarg(text: str) -> tuple[str, Any]:
@@ -185,11 +238,11 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_parser("train", help="rl-zoo training with lazy_ppo registered (rl-zoo's flags; see sb3_lazyact.zoo)")
     commands.add_parser("enjoy", help="rl-zoo's enjoy with lazy_ppo registered (rl-zoo's flags)")
     demo = commands.add_parser("demo", help="pre-train PPO on CartPole-v1, convert to LazyPPO, fine-tune, evaluate")
-    demo.add_argument("--target-skip-ratio", type=float, default=0.8)
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--pretrain-timesteps", type=int, default=100_000)
-    demo.add_argument("--finetune-timesteps", type=int, default=100_000)
-    demo.add_argument("--episodes", type=int, default=20)
+    demo.add_argument("--target-skip-ratio", type=_finite_float, default=0.8, help="eps, in [0, 0.9) (K = 9; default 0.8)")
+    demo.add_argument("--seed", type=_non_negative_int, default=0)
+    demo.add_argument("--pretrain-timesteps", type=_positive_int, default=100_000, help="primitive steps, >= 1")
+    demo.add_argument("--finetune-timesteps", type=_positive_int, default=100_000, help="primitive steps, >= 1")
+    demo.add_argument("--episodes", type=_positive_int, default=20, help="evaluation episodes, >= 1")
     demo.add_argument("--threads", type=_positive_int, default=1, help="torch threads (1 is fastest on small shared machines)")
 
     evaluate = commands.add_parser(
@@ -203,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--baseline", metavar="PPO.zip", help="a plain SB3 PPO model to evaluate beside it")
     evaluate.add_argument("--quantize", action="store_true", help="act with int8 dynamic quantisation of the Linear layers")
     evaluate.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the mode")
-    evaluate.add_argument("--seed", type=int, default=0, help="seed of the env's first reset (default 0)")
+    evaluate.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the env's first reset (default 0)")
     evaluate.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
 
     grid = commands.add_parser(
@@ -218,9 +271,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     grid.add_argument("--output", default="decision_grid.png", help="PNG path (default decision_grid.png)")
     grid.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the mode")
-    grid.add_argument("--seed", type=int, default=0, help="seed of the episode's reset (default 0)")
+    grid.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the episode's reset (default 0)")
     grid.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     return parser
+
+
+def _check_demo_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    # checks that need the demo's K: before the minutes of training, in argparse's error style (exit status 2)
+    import inspect
+
+    from sb3_lazyact.common.lagrangian import check_target_skip_ratio
+    from sb3_lazyact.quickstart import finetune_lazy
+
+    max_skip = inspect.signature(finetune_lazy).parameters["max_skip"].default
+    try:
+        check_target_skip_ratio(args.target_skip_ratio, max_skip)
+    except ValueError as error:
+        parser.error(f"argument --target-skip-ratio: {error} (the demo fine-tunes with max_skip={max_skip})")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -237,7 +304,10 @@ def main(argv: list[str] | None = None) -> int:
 
         zoo_main(argv)
         return 0
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "demo":
+        _check_demo_arguments(parser, args)
     th.set_num_threads(args.threads)
     if args.command == "demo":
         from sb3_lazyact.quickstart import format_demo, run_demo

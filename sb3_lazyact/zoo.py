@@ -10,7 +10,8 @@ algorithm to rl-zoo's tables before calling its own ``train()`` / ``enjoy()``. T
 
 Extra YAML keys for ``lazy_ppo``: LazyPPO's own arguments (``max_skip``, ``target_skip_ratio``,
 ``alpha_lr``, ...) and ``pretrained_ppo``: the path of a PPO zip (such as one rl-zoo trained) to start from
-with :meth:`LazyPPO.from_ppo` (also the ``--pretrained-ppo PATH`` flag).
+with :meth:`LazyPPO.from_ppo` (also the ``--pretrained-ppo PATH`` flag, which is merged with the command
+line's ``-params``; an explicit ``-params pretrained_ppo:...`` wins).
 """
 
 import inspect
@@ -172,6 +173,31 @@ def _lazy_create_test_env(original: Any) -> Any:
     return create_test_env
 
 
+HYPERPARAMS_FLAGS = ("-params", "--hyperparams")
+
+
+def _add_hyperparams(argv: list[str], entries: list[str]) -> list[str]:
+    """
+    Add ``KEY:VALUE`` entries to rl-zoo's ``-params`` / ``--hyperparams`` of a command line, merged with the
+    user's: rl-zoo keeps only the last occurrence of the flag (its ``StoreDict`` replaces the dict), so the entries
+    go at the start of that occurrence, where the user's own entries, read after them, win on a conflict.
+
+    :param argv: rl-zoo's flags
+    :param entries: ``KEY:VALUE`` strings
+    :return: The new flags
+    """
+    expanded: list[str] = []
+    for token in argv:  # "--hyperparams=a:1" is argparse's form of "--hyperparams a:1"
+        flag, separator, value = token.partition("=")
+        expanded += [flag, value] if separator and flag in HYPERPARAMS_FLAGS else [token]
+    argv = expanded
+    positions = [index for index, token in enumerate(argv) if token in HYPERPARAMS_FLAGS]
+    if not positions:
+        return [*argv, "--hyperparams", *entries]
+    last = positions[-1]
+    return [*argv[: last + 1], *entries, *argv[last + 1 :]]
+
+
 def _with_default_config(argv: list[str]) -> list[str]:
     argv = list(argv)
     if "--pretrained-ppo" in argv:
@@ -180,7 +206,7 @@ def _with_default_config(argv: list[str]) -> list[str]:
         if not path or not Path(path).exists():
             raise SystemExit(f"--pretrained-ppo: no such PPO zip: {path!r}")
         del argv[index : index + 2]
-        argv += ["--hyperparams", f"pretrained_ppo:{str(Path(path).resolve())!r}"]
+        argv = _add_hyperparams(argv, [f"pretrained_ppo:{str(Path(path).resolve())!r}"])
     algo = argv[argv.index("--algo") + 1] if "--algo" in argv else "ppo"
     if algo in LAZY_ALGOS and not ({"-conf", "--conf-file"} & set(argv)):
         argv += ["--conf-file", str(CONFIG_DIR / f"{algo}.yml")]

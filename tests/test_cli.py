@@ -66,10 +66,16 @@ def test_eval_with_baseline_and_quantize(saved_models, capsys):
     rows = table_rows(output)
     assert list(rows) == ["LazyPPO (int8)", "PPO (int8)"]
     assert rows["PPO (int8)"][3] == "0.000" and rows["PPO (int8)"][4] == rows["PPO (int8)"][5]
-    match = re.search(r"LazyPPO / PPO: FLOPs ([0-9.]+), inference time ([0-9.]+) \(physical limit 1 - SR = ([0-9.]+)", output)
+    pattern = (
+        r"LazyPPO / PPO per primitive step: FLOPs ([0-9.]+), inference time ([0-9.]+) "
+        r"\(physical limit 1 - SR = ([0-9.]+)\)"
+    )
+    match = re.search(pattern, output)
     assert match is not None, output
+    # per primitive step: total FLOPs over steps of each model
     lazy_flops, ppo_flops = float(rows["LazyPPO (int8)"][7]), float(rows["PPO (int8)"][7])
-    assert float(match.group(1)) == pytest.approx(lazy_flops / ppo_flops, abs=2e-3)
+    lazy_steps, ppo_steps = int(rows["LazyPPO (int8)"][5]), int(rows["PPO (int8)"][5])
+    assert float(match.group(1)) == pytest.approx((lazy_flops / lazy_steps) / (ppo_flops / ppo_steps), abs=2e-3)
     assert float(match.group(3)) == pytest.approx(1 - float(rows["LazyPPO (int8)"][3]), abs=2e-3)
     assert "FLOPs are those of the float model" in output
 

@@ -172,8 +172,10 @@ def test_runner_actor_module_and_predict_path_agree(n_envs):
     assert fast["acting_path"] == "actor_module" and sb3["acting_path"] == "predict"
     for key in ("episode_rewards", "episode_lengths", "inferences", "forward_calls", "steps", "skip_ratio"):
         assert fast[key] == sb3[key], key
-    # the module shares the policy's layers: the skip head ran once per decision state on both paths
-    assert sum(skip_rows[: fast["forward_calls"]]) == fast["inferences"]
+    # the module shares the policy's layers: the skip head ran once per decision state on both paths (with several
+    # envs also for the extra and unfinished episodes, which the result does not count)
+    rows = sum(skip_rows[: fast["forward_calls"]])
+    assert rows == fast["inferences"] if n_envs == 1 else rows >= fast["inferences"]
     assert 0 < fast["inferences"] < fast["steps"]
 
 

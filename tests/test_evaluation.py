@@ -34,7 +34,11 @@ def test_network_runs_once_per_decision_state(lazy_model, n_envs):
     features = ForwardCounter(lazy_model.policy.mlp_extractor.policy_net)
     env = make_lazy_vec_env("CartPole-v1", n_envs=n_envs, max_skip=4, seed=0, lazy_wrapper=False)
     result = evaluate_lazy_policy(lazy_model, env, n_eval_episodes=4, count_flops=False, deterministic=False)
-    assert result["inferences"] == counter.rows == features.rows
+    assert counter.rows == features.rows
+    if n_envs == 1:
+        assert result["inferences"] == counter.rows
+    else:  # the network also ran for the extra and unfinished episodes, which the result does not count
+        assert result["inferences"] <= counter.rows
     assert result["forward_calls"] == counter.calls
     assert 0 < result["inferences"] < result["steps"]
     assert result["skip_ratio"] == pytest.approx(1 - result["inferences"] / result["steps"])

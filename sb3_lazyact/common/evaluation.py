@@ -66,6 +66,13 @@ class LazyRunner:
     observations, or ``use_actor_module=False``) through the policy's ``_predict``. ``inference_seconds`` times
     that forward call only, not the conversion of the observations to a tensor nor of the actions back to numpy.
 
+    The observations the network runs on are checked first: a NaN or infinite entry raises a ValueError (SB3's
+    ``predict`` fails on them too, while the actor module would pick an arbitrary action).
+
+    Counters: ``steps``, ``inferences``, ``forward_calls`` and ``inference_seconds`` sum over all envs since the
+    runner was built; ``env_steps``, ``env_inferences`` and ``env_inference_seconds`` hold the same per env (the
+    time of a batched forward pass split evenly over its rows), so that a caller can count whole episodes only.
+
     Usage::
 
         runner = LazyRunner(model, n_envs=env.num_envs)
@@ -118,6 +125,9 @@ class LazyRunner:
         self.forward_calls = 0
         self.steps = 0
         self.inference_seconds = 0.0
+        self.env_steps = np.zeros(n_envs, dtype=np.int64)
+        self.env_inferences = np.zeros(n_envs, dtype=np.int64)
+        self.env_inference_seconds = np.zeros(n_envs, dtype=np.float64)
 
     def reset(self, episode_starts: np.ndarray | list[bool] | None = None) -> None:
         """
@@ -195,9 +205,14 @@ class LazyRunner:
                 subset: Any = {key: np.asarray(value)[empty] for key, value in observations.items()}
             else:
                 subset = np.asarray(observations)[empty]
+            _check_finite_observations(subset, empty)
+            seconds_before = self.inference_seconds
             for index, (skip, inner) in zip(empty, self._decide(subset), strict=False):
                 self._queues[index] = [inner] * (skip + 1)
+            self.env_inferences[empty] += 1
+            self.env_inference_seconds[empty] += (self.inference_seconds - seconds_before) / len(empty)
         self.steps += self.n_envs
+        self.env_steps += 1
         chosen = [queue.pop(0) for queue in self._queues]
         return np.stack([np.asarray(action) for action in chosen])
 
@@ -215,6 +230,24 @@ class LazyRunner:
     def skip_ratio(self) -> float:
         """Fraction of primitive steps at which no network ran."""
         return 0.0 if self.steps == 0 else 1.0 - self.inferences / self.steps
+
+
+def _check_finite_observations(observations: Any, env_indices: list[int]) -> None:
+    # a cheap np.isfinite over the batch the network is about to run on (integer observations are always finite)
+    parts = observations.items() if isinstance(observations, dict) else [(None, observations)]
+    for key, values in parts:
+        values = np.asarray(values)
+        if not np.issubdtype(values.dtype, np.inexact):
+            continue
+        finite = np.isfinite(values.reshape(len(env_indices), -1)).all(axis=1)
+        if not finite.all():
+            bad = [env_indices[row] for row in np.flatnonzero(~finite)]
+            where = "observation" if key is None else f"observation[{key!r}]"
+            raise ValueError(
+                f"the {where} of env {bad[0]} (of envs {bad}) contains NaN or inf, so the policy cannot act on it: "
+                f"{values[np.flatnonzero(~finite)[0]]!r}. Find the step that produced it by wrapping the VecEnv in "
+                "SB3's VecCheckNan(env, raise_exception=True), or fix the env's observations"
+            )
 
 
 def _check_acting_policy(policy: ActorCriticPolicy, acting_policy: ActorCriticPolicy) -> None:
@@ -343,6 +376,12 @@ def evaluate_lazy_policy(
     in the spirit of SB3's ``evaluate_policy``: episodes are split evenly across the envs of a VecEnv, and
     the ``Monitor`` statistics (raw rewards, primitive lengths) are used where the env has a Monitor.
 
+    Only the episodes that are reported count: ``steps``, ``inferences``, ``flops`` and ``inference_seconds``
+    sum over the ``n_eval_episodes`` episodes whose rewards and lengths are returned, not over the extra
+    episodes that envs which already met their share run meanwhile, nor over the unfinished ones left when the
+    evaluation stops (SB3's ``evaluate_policy`` leaves those out of its statistics the same way). ``forward_calls``
+    counts every batched forward pass that ran.
+
     A :class:`sb3_lazyact.LazyMAPPO` model is evaluated with per-agent action queues by
     :func:`sb3_lazyact.mappo.evaluate_lazy_mappo`; ``env`` is then a function returning a new PettingZoo
     ParallelEnv, and the same keys are returned, counted per agent-step (``steps`` sums the live agents' primitive
@@ -364,6 +403,8 @@ def evaluate_lazy_policy(
         ``skip_ratio``, ``inferences``, ``forward_calls``, ``steps`` (primitive), ``flops_per_inference``,
         ``flops`` (both of the float model), ``inference_seconds``, ``torch_threads``, ``quantized``,
         ``acting_path`` (and ``episode_rewards``, ``episode_lengths``)
+    :raises ValueError: for an observation with NaN or inf entries where the network would run on it (see
+        :class:`LazyRunner`), among the argument checks
     """
     check_int_at_least("n_eval_episodes", n_eval_episodes, 1)
     # a LazyMAPPO exists only once its module (which needs PettingZoo) is imported: no import here otherwise
@@ -398,6 +439,13 @@ def evaluate_lazy_policy(
     )
     episode_rewards: list[float] = []
     episode_lengths: list[int] = []
+    # the runner's per-env counters when each env's current episode began; an episode adds its share to the totals
+    # only when it is reported
+    episode_start_steps = np.zeros(n_envs, dtype=np.int64)
+    episode_start_inferences = np.zeros(n_envs, dtype=np.int64)
+    episode_start_seconds = np.zeros(n_envs, dtype=np.float64)
+    counted_steps = counted_inferences = 0
+    counted_seconds = 0.0
     episode_counts = np.zeros(n_envs, dtype=int)
     episode_count_targets = np.array([(n_eval_episodes + i) // n_envs for i in range(n_envs)], dtype=int)
     current_rewards = np.zeros(n_envs)
@@ -411,18 +459,25 @@ def evaluate_lazy_policy(
         current_rewards += rewards
         current_lengths += 1
         for index in range(n_envs):
-            if not dones[index] or episode_counts[index] >= episode_count_targets[index]:
+            if not dones[index]:
                 continue
             info = infos[index]
-            if is_monitored:
-                if "episode" in info:
+            if is_monitored and "episode" not in info:
+                continue  # e.g. a life lost inside a game the Monitor reports as one episode: that episode goes on
+            if episode_counts[index] < episode_count_targets[index]:
+                if is_monitored:
                     episode_rewards.append(float(info["episode"]["r"]))
                     episode_lengths.append(int(info["episode"]["l"]))
-                    episode_counts[index] += 1
-            else:
-                episode_rewards.append(float(current_rewards[index]))
-                episode_lengths.append(int(current_lengths[index]))
+                else:
+                    episode_rewards.append(float(current_rewards[index]))
+                    episode_lengths.append(int(current_lengths[index]))
                 episode_counts[index] += 1
+                counted_steps += int(runner.env_steps[index] - episode_start_steps[index])
+                counted_inferences += int(runner.env_inferences[index] - episode_start_inferences[index])
+                counted_seconds += float(runner.env_inference_seconds[index] - episode_start_seconds[index])
+            episode_start_steps[index] = runner.env_steps[index]
+            episode_start_inferences[index] = runner.env_inferences[index]
+            episode_start_seconds[index] = runner.env_inference_seconds[index]
         current_rewards[dones] = 0
         current_lengths[dones] = 0
         runner.reset(dones)
@@ -433,13 +488,13 @@ def evaluate_lazy_policy(
         "std_reward": float(np.std(episode_rewards)),
         "mean_length": float(np.mean(episode_lengths)),
         "episodes": len(episode_rewards),
-        "skip_ratio": runner.skip_ratio,
-        "inferences": runner.inferences,
+        "skip_ratio": 1.0 - counted_inferences / counted_steps,
+        "inferences": counted_inferences,
         "forward_calls": runner.forward_calls,
-        "steps": runner.steps,
+        "steps": counted_steps,
         "flops_per_inference": flops_per_inference,
-        "flops": None if flops_per_inference is None else flops_per_inference * runner.inferences,
-        "inference_seconds": runner.inference_seconds,
+        "flops": None if flops_per_inference is None else flops_per_inference * counted_inferences,
+        "inference_seconds": counted_seconds,
         "torch_threads": th.get_num_threads(),
         "quantized": bool(quantize),
         "acting_path": runner.acting_path,
@@ -448,6 +503,25 @@ def evaluate_lazy_policy(
         result["episode_rewards"] = episode_rewards
         result["episode_lengths"] = episode_lengths
     return result
+
+
+def per_step_ratio(result: dict[str, Any], baseline: dict[str, Any], key: str) -> float:
+    """
+    ``result[key]`` per primitive step over ``baseline[key]`` per primitive step, for two
+    :func:`evaluate_lazy_policy` results. Totals over episodes of different lengths do not compare (a policy
+    whose episodes end sooner would look cheaper); costs per primitive step do. For FLOPs this is
+    ``(flops_per_inference * (1 - skip_ratio))`` of ``result`` over the same of ``baseline``.
+
+    :param result: The evaluation of the model to compare (e.g. the LazyPPO)
+    :param baseline: The evaluation of the model to compare with (e.g. the PPO), on the same task
+    :param key: A total over the evaluation: ``"flops"``, ``"inference_seconds"`` or ``"inferences"``
+    :return: The ratio; NaN where a value is missing (FLOPs not counted) or the baseline's is zero
+    """
+    values = (result.get(key), result.get("steps"), baseline.get(key), baseline.get("steps"))
+    if any(value is None for value in values) or not values[1] or not values[2] or not values[3]:
+        return float("nan")
+    value, steps, baseline_value, baseline_steps = (float(v) for v in values)  # type: ignore[arg-type]
+    return (value / steps) / (baseline_value / baseline_steps)
 
 
 EVALUATION_COLUMNS = (

@@ -49,8 +49,11 @@ def composite_action_space(inner: spaces.Space, max_skip: int) -> spaces.Space:
     - ``Discrete(n)`` -> ``MultiDiscrete([K + 1, n])``
     - ``MultiDiscrete(nvec)`` -> ``MultiDiscrete([K + 1, *nvec])`` (1-d ``nvec`` only)
     - ``MultiBinary(n)`` -> ``MultiDiscrete([K + 1, 2, ..., 2])``
-    - ``Box(low, high)`` -> ``Box([0, *low], [K, *high])`` (float32, flattened); the skip coordinate
-      is rounded to the nearest integer when decoded.
+    - ``Box(low, high)`` -> ``Box([0, *low], [K, *high])`` (float32, flattened). A flat action must lie in
+      these bounds, as the actions SB3 sends do (it clips them to the action space before stepping): the skip
+      coordinate must be in ``[0, K]`` and is then rounded to the nearest integer (``np.rint``, ties to even;
+      with K = 3, 0.4 gives k = 0 and 2.6 gives k = 3, while -0.4 and 3.6 are rejected), and the inner
+      coordinates must be in ``[low, high]``.
 
     Non-zero ``start`` of discrete spaces is handled by the wrapper: the flat space always starts at 0.
 
@@ -95,6 +98,33 @@ def decode_inner_action(flat_inner: np.ndarray, inner: spaces.Space) -> Any:
     return flat_inner.astype(inner.dtype).reshape(inner.shape)
 
 
+def _numeric_array(value: Any, what: str) -> np.ndarray:
+    # np.asarray of a number (bool and integer included) or of an array of numbers; anything else is refused
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError) as error:  # ragged sequences
+        raise ValueError(f"{what} must be a number or an array of numbers, got {value!r}") from error
+    if not (np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.bool_)) or np.iscomplexobj(array):
+        raise ValueError(f"{what} must be a number or an array of numbers, got {value!r}")
+    return array
+
+
+def _is_whole(values: np.ndarray) -> bool:
+    # every entry finite and a whole number (an integer or bool array always is)
+    if not np.issubdtype(values.dtype, np.floating):
+        return True
+    return bool(np.all(np.isfinite(values)) and np.all(values == np.round(values)))
+
+
+def _box_hint(space: spaces.Space) -> str:
+    if not isinstance(space, spaces.Box):
+        return ""
+    return (
+        f" (low={space.low.tolist()}, high={space.high.tolist()}); clip the action to the space first, as SB3 does "
+        "with np.clip(action, low, high) before env.step"
+    )
+
+
 class LazyActWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """
     Executes a composite action ``(k, a)``: the inner action ``a`` is repeated for ``k + 1`` primitive
@@ -126,44 +156,93 @@ class LazyActWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def decode_action(self, action: Any) -> tuple[int, Any]:
         """
-        Split a composite action into the skip length and the inner action.
+        Split a composite action into the skip length and the inner action, checking both.
+
+        - Tuple form ``(k, a)``: ``k`` must be a whole number in ``{0, ..., K}``; ``a`` is an action of the inner
+          space. For ``Discrete`` it must be an integer scalar (an int, or a 0-d integer array); for
+          ``MultiDiscrete`` / ``MultiBinary`` an array of whole numbers with the space's number of entries; for
+          ``Box`` an array inside the bounds. Whole-number floats (``1.0``) count as integers, as they do for ``k``;
+          fractional values are rejected, never truncated.
+        - Flat form ``[k, *a]`` (the form of ``self.action_space``, which SB3 sends): for discrete inner spaces
+          every coordinate must be a whole number inside ``self.action_space``; for ``Box`` the action must lie
+          inside the composite Box's bounds, the skip coordinate in ``[0, K]`` (then rounded to the nearest
+          integer, see :func:`composite_action_space`) and the inner coordinates in the inner Box's bounds.
 
         :param action: A tuple ``(k, a)`` or a flat array ``[k, *a]`` in the form of ``self.action_space``
         :return: ``(k, inner_action)``
+        :raises ValueError: naming the value and the space, for an action outside the space
         """
+        inner_space = self.inner_action_space
         if isinstance(action, tuple):
             if len(action) != 2:
                 raise ValueError(f"a tuple action must be (k, a), got a tuple of length {len(action)}")
             skip, inner_action = action
-            skip = self._check_skip(skip, allow_rounding=False)
-            if not self.inner_action_space.contains(self._as_inner_type(inner_action)):
-                raise ValueError(f"inner action {inner_action!r} is not in {self.inner_action_space}")
-            return skip, self._as_inner_type(inner_action)
-        flat = np.asarray(action)
+            skip = self._check_skip(skip, flat_box=False)
+            return skip, self._inner_action_from_tuple(inner_action)
+        flat = _numeric_array(action, "a flat action")
         if flat.shape != self.action_space.shape:
             raise ValueError(
                 f"a flat action must have shape {self.action_space.shape} (skip length first), got shape {flat.shape}"
             )
-        skip = self._check_skip(flat[0], allow_rounding=isinstance(self.inner_action_space, spaces.Box))
-        inner_action = decode_inner_action(flat[1:], self.inner_action_space)
-        if not isinstance(self.inner_action_space, spaces.Box) and not self.inner_action_space.contains(inner_action):
-            raise ValueError(f"inner action {inner_action!r} (decoded from {flat!r}) is not in {self.inner_action_space}")
+        is_box = isinstance(inner_space, spaces.Box)
+        skip = self._check_skip(flat[0], flat_box=is_box)
+        if not is_box and not _is_whole(flat[1:]):
+            raise ValueError(
+                f"flat action {flat!r}: the inner action of {inner_space} must be whole numbers (the flat space is "
+                f"{self.action_space}), got {flat[1:]!r}; a fractional action is not truncated"
+            )
+        inner_action = decode_inner_action(flat[1:], inner_space)
+        if not inner_space.contains(inner_action):
+            raise ValueError(
+                f"inner action {inner_action!r} (decoded from the flat action {flat!r}) is not in {inner_space}"
+                + _box_hint(inner_space)
+            )
         return skip, inner_action
 
-    def _as_inner_type(self, inner_action: Any) -> Any:
+    def _inner_action_from_tuple(self, inner_action: Any) -> Any:
         inner = self.inner_action_space
+        values = _numeric_array(inner_action, f"the inner action of {inner}")
         if isinstance(inner, spaces.Discrete):
-            return int(inner_action)
-        return np.asarray(inner_action, dtype=inner.dtype).reshape(inner.shape)
+            if values.ndim != 0:
+                raise ValueError(
+                    f"the inner action of {inner} must be an integer scalar (an int, or a 0-d integer array), got "
+                    f"{inner_action!r} of shape {values.shape}; pass int(a) or a[0] instead"
+                )
+        elif values.size != int(np.prod(inner.shape)):
+            raise ValueError(
+                f"the inner action of {inner} must have shape {inner.shape}, got {inner_action!r} of shape {values.shape}"
+            )
+        if not isinstance(inner, spaces.Box) and not _is_whole(values):
+            raise ValueError(
+                f"the inner action of {inner} must be an integer (an int, or an integer array), got {inner_action!r}; "
+                "a fractional action is not truncated"
+            )
+        if isinstance(inner, spaces.Discrete):
+            converted: Any = int(values)
+        else:
+            converted = values.astype(inner.dtype).reshape(inner.shape)
+        if not inner.contains(converted):
+            raise ValueError(f"inner action {inner_action!r} is not in {inner}" + _box_hint(inner))
+        return converted
 
-    def _check_skip(self, skip: Any, allow_rounding: bool) -> int:
-        value = float(skip)
-        if not np.isfinite(value) or (not allow_rounding and not value.is_integer()):
-            raise ValueError(f"skip length k must be an integer in {{0, ..., {self.max_skip}}}, got {skip!r}")
-        rounded = int(np.rint(value))
-        if not 0 <= rounded <= self.max_skip:
-            raise ValueError(f"skip length k must be an integer in {{0, ..., {self.max_skip}}}, got {skip!r}")
-        return rounded
+    def _check_skip(self, skip: Any, flat_box: bool) -> int:
+        allowed = f"an integer in {{0, ..., {self.max_skip}}}"
+        array = _numeric_array(skip, "the skip length k")
+        if array.ndim != 0:
+            raise ValueError(f"skip length k must be {allowed} (a scalar), got {skip!r}")
+        value = float(array)
+        if flat_box:
+            # the flat Box form: the skip coordinate must be in the composite Box's bounds [0, K], then it is rounded
+            if not 0.0 <= value <= self.max_skip:
+                raise ValueError(
+                    f"the skip coordinate of a flat Box action must be in [0, {self.max_skip}] (the bounds of "
+                    f"{self.action_space}; it is then rounded to the nearest integer), got {skip!r}; clip the action "
+                    "to the action space first, as SB3 does before env.step"
+                )
+            return int(np.rint(value))
+        if not np.isfinite(value) or not value.is_integer() or not 0 <= value <= self.max_skip:
+            raise ValueError(f"skip length k must be {allowed}, got {skip!r}")
+        return int(value)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """
