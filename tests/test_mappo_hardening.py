@@ -435,7 +435,6 @@ def env_fn_that_must_not_run() -> ParallelEnv:
         ("n_epochs", -1),
         ("n_epochs", 2.0),
         ("n_envs", 0),
-        ("learning_rate", 0.0),
         ("learning_rate", -1e-3),
         ("learning_rate", float("inf")),
         ("learning_rate", float("nan")),

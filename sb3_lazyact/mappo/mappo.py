@@ -28,8 +28,8 @@ from sb3_lazyact.common.validation import (
     check_choice,
     check_cost_settings,
     check_int_at_least,
-    check_non_negative_float,
     check_positive_float,
+    check_ppo_arguments,
 )
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
@@ -74,20 +74,6 @@ SAVED_KEYS = (
 # Attributes of a saved multiplier that are settings (constructor arguments), not state: on load, arguments given
 # to LazyMAPPO.load override them while alpha, the counters and the measurement window are restored
 MULTIPLIER_SETTINGS = ("target_skip_ratio", "alpha_lr", "update_interval", "kp", "kd")
-
-
-def check_unit_interval(name: str, value: Any) -> float:
-    """
-    Check that ``value`` is a real number (not a bool) in ``[0, 1]``.
-
-    :param name: Parameter name, used in the error message
-    :param value: Value given by the user
-    :return: ``value`` as a float
-    """
-    real = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
-    if not real or not 0.0 <= value <= 1.0:
-        raise ValueError(f"{name} must be a float in [0, 1], got {value!r}")
-    return float(value)
 
 
 def read_saved_model(path: str, device: th.device | str = "cpu") -> dict[str, Any]:
@@ -321,17 +307,17 @@ class LazyMAPPO:
         check_int_at_least("n_envs", n_envs, 1, "env copies")
         check_int_at_least("n_steps", n_steps, 1, "primitive steps per env per rollout")
         check_int_at_least("batch_size", batch_size, 2)
-        check_int_at_least("n_epochs", n_epochs, 1, "PPO epochs per rollout")
-        for name, value in (("learning_rate", learning_rate), ("clip_range", clip_range), ("max_grad_norm", max_grad_norm)):
-            check_positive_float(name, value)
-        for name, value in (
-            ("ent_coef", ent_coef),
-            ("skip_ent_coef", skip_ent_coef),
-            ("vf_coef", vf_coef),
-            ("cost_vf_coef", cost_vf_coef),
-        ):
-            check_non_negative_float(name, value, "a loss coefficient")
-        check_unit_interval("gae_lambda", gae_lambda)
+        check_ppo_arguments(
+            learning_rate=learning_rate,
+            n_epochs=n_epochs,
+            gae_lambda=gae_lambda,
+            clip_range=clip_range,
+            ent_coef=ent_coef,
+            skip_ent_coef=skip_ent_coef,
+            vf_coef=vf_coef,
+            cost_vf_coef=cost_vf_coef,
+            max_grad_norm=max_grad_norm,
+        )
         self.lagrangian_callback = make_lagrangian_callback(
             target_skip_ratio,
             self.max_skip,
