@@ -21,7 +21,9 @@ def test_update_rule_and_clamp_at_zero():
 
 
 def test_alpha_moves_once_per_interval_of_gradient_steps_with_the_window_skip_ratio():
-    callback = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=1.0, update_interval=100, initial_alpha=0.1)
+    callback = LagrangianCallback(
+        target_skip_ratio=0.5, alpha_lr=1.0, update_interval=100, initial_alpha=0.1, per_rollout=False
+    )
     callback.record([1, 1, 2])  # SR = 1/4
     assert not callback.maybe_update(99)
     assert callback.alpha == pytest.approx(0.1)
@@ -36,6 +38,22 @@ def test_alpha_moves_once_per_interval_of_gradient_steps_with_the_window_skip_ra
     assert callback.alpha == pytest.approx(0.35 - 0.25 - 0.25 if 0.35 - 0.5 > 0 else 0.0)
     assert callback.n_adjustments == 3
     assert callback.last_skip_ratio == pytest.approx(0.75)
+
+
+@pytest.mark.parametrize("gradient_steps_per_rollout", [20, 80, 480])
+def test_per_rollout_alpha_moves_alpha_lr_times_the_error_per_rollout_on_any_batch_settings(gradient_steps_per_rollout):
+    # 10 rollouts at SR 0.25 below a target of 0.5: alpha rises by 10 * alpha_lr * 0.25 whatever G is
+    callback = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=0.4, update_interval=100, per_rollout=True)
+    gradient_steps = 0
+    for _ in range(10):
+        callback.record([1, 1, 2])
+        gradient_steps += gradient_steps_per_rollout
+        callback.maybe_update(gradient_steps)
+    assert callback.alpha == pytest.approx(10 * 0.4 * 0.25)
+    unscaled = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=0.4, update_interval=100, per_rollout=False)
+    unscaled.record([1, 1, 2])
+    unscaled.maybe_update(10 * gradient_steps_per_rollout)
+    assert unscaled.alpha == pytest.approx(10 * gradient_steps_per_rollout // 100 * 0.4 * 0.25)
 
 
 @pytest.mark.parametrize(

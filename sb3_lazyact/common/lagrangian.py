@@ -48,17 +48,27 @@ class LagrangianCallback(BaseCallback):
     """
     Dual ascent on the multiplier alpha of the constraint ``skip_ratio >= target_skip_ratio``:
 
-    ``alpha <- max(0, alpha + alpha_lr * (target_skip_ratio - SR))``
+    ``alpha <- max(0, alpha + alpha_lr * scale * (target_skip_ratio - SR))``
 
     applied once per ``update_interval`` optimiser (gradient) steps of the algorithm, SR being the
     skip ratio of the decisions collected since the previous adjustment. The check runs at the start of
     each rollout, after the previous ``train()``; if several intervals elapsed, the rule is applied once per
     interval with the same SR. Its state (alpha and all counters) is saved with the model.
 
+    ``scale`` can make the multiplier's speed independent of the batch settings. With ``per_rollout=True``
+    it is ``update_interval / G``, G the gradient steps of the last ``train()`` (``n_epochs x``
+    the mini-batches of one rollout, fewer if ``target_kl`` stopped it early): there are ``G /
+    update_interval`` adjustments per rollout, so alpha moves by ``alpha_lr * (eps - SR)`` per rollout on
+    every configuration, the same unit in which PPO's clipping bounds how far the policy itself moves.
+    Without it (``per_rollout=False``, the default: ``scale = 1``) alpha moves ``G / update_interval`` times as fast on a
+    configuration with G gradient steps per rollout (6 adjustments per rollout with 8 envs x 512 decisions
+    and 10 epochs of 64, one per 5 rollouts with 8 x 16 decisions and 20 epochs of 128).
+
     :param target_skip_ratio: eps, the skip ratio to reach at least
-    :param alpha_lr: eta, the step size of the multiplier
+    :param alpha_lr: eta, the step size of the multiplier (per rollout at unit error, see ``per_rollout``)
     :param update_interval: Gradient steps between two adjustments (the paper: 100)
     :param initial_alpha: Starting value of alpha
+    :param per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout
     :param verbose: Verbosity level
     """
 
@@ -68,6 +78,7 @@ class LagrangianCallback(BaseCallback):
         alpha_lr: float = 0.05,
         update_interval: int = 100,
         initial_alpha: float = 0.0,
+        per_rollout: bool = False,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
@@ -85,6 +96,10 @@ class LagrangianCallback(BaseCallback):
         self.alpha_lr = float(alpha_lr)
         self.update_interval = int(update_interval)
         self.alpha = float(initial_alpha)
+        self.per_rollout = bool(per_rollout)
+        # Gradient steps seen at the previous check and those of the last train() (G)
+        self.previous_gradient_steps = 0
+        self.rollout_gradient_steps = 0
         # Number of adjustments applied so far
         self.n_adjustments = 0
         # Decisions and primitive steps since the previous adjustment
@@ -110,15 +125,23 @@ class LagrangianCallback(BaseCallback):
             return 0.0
         return (self.window_steps - self.window_decisions) / self.window_steps
 
-    def update_alpha(self, measured_skip_ratio: float) -> float:
+    def update_alpha(self, measured_skip_ratio: float, scale: float = 1.0) -> float:
         """
         One application of the update rule.
 
         :param measured_skip_ratio: SR
+        :param scale: Factor of the step size (see ``per_rollout``)
         :return: The new alpha
         """
-        self.alpha = max(0.0, self.alpha + self.alpha_lr * (self.target_skip_ratio - measured_skip_ratio))
+        self.alpha = max(0.0, self.alpha + self.alpha_lr * scale * (self.target_skip_ratio - measured_skip_ratio))
         return self.alpha
+
+    @property
+    def step_scale(self) -> float:
+        """The factor of ``alpha_lr`` in one adjustment: ``update_interval / G`` per rollout, else 1."""
+        if not self.per_rollout or self.rollout_gradient_steps <= 0:
+            return 1.0
+        return self.update_interval / self.rollout_gradient_steps
 
     def maybe_update(self, gradient_steps: int) -> bool:
         """
@@ -127,12 +150,16 @@ class LagrangianCallback(BaseCallback):
         :param gradient_steps: Total gradient steps of the algorithm so far
         :return: Whether alpha was adjusted
         """
+        if gradient_steps > self.previous_gradient_steps:
+            self.rollout_gradient_steps = gradient_steps - self.previous_gradient_steps
+        self.previous_gradient_steps = gradient_steps
         due = gradient_steps // self.update_interval - self.n_adjustments
         if due <= 0 or self.window_steps == 0:
             return False
         measured = self.window_skip_ratio
+        scale = self.step_scale
         for _ in range(due):
-            self.update_alpha(measured)
+            self.update_alpha(measured, scale)
         self.n_adjustments += due
         self.last_skip_ratio = measured
         self.window_decisions = 0
@@ -161,6 +188,8 @@ class LagrangianCallback(BaseCallback):
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        # Models saved before per_rollout existed adjusted alpha by alpha_lr per adjustment
+        self.__dict__.update({"per_rollout": False, "previous_gradient_steps": 0, "rollout_gradient_steps": 0})
         self.__dict__.update(state)
         self.locals = {}
         self.globals = {}
@@ -183,6 +212,7 @@ class PIDLagrangianCallback(LagrangianCallback):
     :param kd: Derivative gain (on increases of the violation only)
     :param update_interval: Gradient steps between two adjustments
     :param initial_alpha: Starting value of the integral term (and so of alpha)
+    :param per_rollout: Scale the integral gain as :class:`LagrangianCallback` scales ``alpha_lr``
     :param verbose: Verbosity level
     """
 
@@ -194,10 +224,16 @@ class PIDLagrangianCallback(LagrangianCallback):
         kd: float = 0.0,
         update_interval: int = 100,
         initial_alpha: float = 0.0,
+        per_rollout: bool = False,
         verbose: int = 0,
     ) -> None:
         super().__init__(
-            target_skip_ratio, alpha_lr=ki, update_interval=update_interval, initial_alpha=initial_alpha, verbose=verbose
+            target_skip_ratio,
+            alpha_lr=ki,
+            update_interval=update_interval,
+            initial_alpha=initial_alpha,
+            per_rollout=per_rollout,
+            verbose=verbose,
         )
         for name, value in (("kp", kp), ("kd", kd)):
             check_non_negative_float(name, value)
@@ -206,15 +242,16 @@ class PIDLagrangianCallback(LagrangianCallback):
         self.integral = float(initial_alpha)
         self.previous_error: float | None = None
 
-    def update_alpha(self, measured_skip_ratio: float) -> float:
+    def update_alpha(self, measured_skip_ratio: float, scale: float = 1.0) -> float:
         """
         One PID step.
 
         :param measured_skip_ratio: SR
+        :param scale: Factor of the integral gain (see ``per_rollout``)
         :return: The new alpha
         """
         error = self.target_skip_ratio - measured_skip_ratio
-        self.integral = max(0.0, self.integral + self.alpha_lr * error)
+        self.integral = max(0.0, self.integral + self.alpha_lr * scale * error)
         derivative = 0.0 if self.previous_error is None else max(0.0, error - self.previous_error)
         self.previous_error = error
         self.alpha = max(0.0, self.kp * error + self.integral + self.kd * derivative)

@@ -132,6 +132,9 @@ class LazyPPO(OnPolicyAlgorithm):
         with the reward advantage ``A_R`` alone (the decision cost does not depend on a given k, so its
         advantage only adds variance to the action's gradient). False: one clipped ratio of the joint
         probability with the Lagrangian advantage (the LazyAct paper's form)
+    :param standardize_lagrangian_terms: Standardise the reward and the cost advantages over each mini-batch
+        before combining them into ``(A_R - alpha A_C) / (1 + alpha)``, so that alpha weighs the constraint in the
+        same units on every task (alpha = 1: equal weight), whatever the scale of the rewards
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (its gradient carries
         a weaker signal than the action head's: the effect of a skip length shows only in later rewards)
     (the other parameters are those of SB3's ``PPO``; ``n_steps`` counts decisions)
@@ -176,6 +179,7 @@ class LazyPPO(OnPolicyAlgorithm):
         target_kl: float | None = None,
         trainable: str = "all",
         factored_policy_loss: bool = True,
+        standardize_lagrangian_terms: bool = False,
         skip_lr_scale: float = 1.0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -230,6 +234,7 @@ class LazyPPO(OnPolicyAlgorithm):
         self.lagrangian_callback = lagrangian_callback
         self.skip_ent_coef = skip_ent_coef
         self.factored_policy_loss = factored_policy_loss
+        self.standardize_lagrangian_terms = standardize_lagrangian_terms
         self.skip_lr_scale = check_positive_float("skip_lr_scale", skip_lr_scale)
         self.cost_vf_coef = cost_vf_coef
         self._n_gradient_steps = 0
@@ -583,7 +588,9 @@ class LazyPPO(OnPolicyAlgorithm):
                 cost_values = cost_values.flatten()
                 log_prob = skip_log_prob + action_log_prob
                 reward_advantages = rollout_data.advantages
-                lagrangian_advantages = lagrangian_advantage(reward_advantages, rollout_data.cost_advantages, alpha)
+                lagrangian_advantages = lagrangian_advantage(
+                    reward_advantages, rollout_data.cost_advantages, alpha, self.standardize_lagrangian_terms
+                )
                 if self.factored_policy_loss:
                     # The decision cost depends on k only: the action factor learns from the reward advantage,
                     # the skip factor from the Lagrangian one; each factor has its own clipped ratio
