@@ -11,7 +11,7 @@ import torch as th
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-import sb3_lazyact.mappo.mappo as mappo_module
+import sb3_lazyact.common.losses as losses_module
 from sb3_lazyact import LazyMAPPO
 from sb3_lazyact.common.lagrangian import LagrangianCallback, PIDLagrangianCallback
 from sb3_lazyact.mappo import evaluate_lazy_mappo
@@ -203,13 +203,14 @@ def test_masks_on_some_steps_only_are_stored_and_trained_as_acted(monkeypatch, m
         seed=0,
     )
     log_ratios: list[list[th.Tensor]] = []
-    original = mappo_module.clipped_surrogate_loss
+    original = losses_module.clipped_surrogate_loss
 
     def recording_loss(terms, *args, **kwargs):
         log_ratios.append([log_ratio.detach().clone() for log_ratio, _ in terms])
         return original(terms, *args, **kwargs)
 
-    monkeypatch.setattr(mappo_module, "clipped_surrogate_loss", recording_loss)
+    # the shared loss (common/losses.py::lazy_ppo_loss) calls it
+    monkeypatch.setattr(losses_module, "clipped_surrogate_loss", recording_loss)
     model.collect_rollouts()
     data = model.rollout_buffer.data
     masks = data["masks"]

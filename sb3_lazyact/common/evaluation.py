@@ -1,6 +1,5 @@
 """Deployment of a lazy policy: an action-queue runner and inference / FLOPs / time accounting."""
 
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -382,11 +381,12 @@ def evaluate_lazy_policy(
     evaluation stops (SB3's ``evaluate_policy`` leaves those out of its statistics the same way). ``forward_calls``
     counts every batched forward pass that ran.
 
-    A :class:`sb3_lazyact.LazyMAPPO` model is evaluated with per-agent action queues by
-    :func:`sb3_lazyact.mappo.evaluate_lazy_mappo`; ``env`` is then a function returning a new PettingZoo
-    ParallelEnv, and the same keys are returned, counted per agent-step (``steps`` sums the live agents' primitive
-    steps, ``inferences`` the agents' actor rows, ``mean_reward`` the episode reward summed over the agents).
-    ``acting_policy``, ``quantize`` and ``use_actor_module`` do not apply to it (a ValueError if set).
+    A model with an ``evaluate_lazy(env, n_eval_episodes=, deterministic=, count_flops=)`` method evaluates
+    itself with it: :class:`sb3_lazyact.LazyMAPPO` runs per-agent action queues
+    (:func:`sb3_lazyact.mappo.evaluate_lazy_mappo`); ``env`` is then a function returning a new PettingZoo
+    ParallelEnv, and the same keys are returned, counted per agent-step (``steps`` sums the live agents'
+    primitive steps, ``inferences`` the agents' actor rows, ``mean_reward`` the episode reward summed over the
+    agents). ``acting_policy``, ``quantize`` and ``use_actor_module`` do not apply to it (a ValueError if set).
 
     :param model: A LazyPPO or PPO model, or its policy, or a LazyMAPPO model
     :param env: Raw env id, gymnasium env or VecEnv (without LazyActWrapper); for LazyMAPPO a ParallelEnv factory
@@ -407,20 +407,15 @@ def evaluate_lazy_policy(
         :class:`LazyRunner`), among the argument checks
     """
     check_int_at_least("n_eval_episodes", n_eval_episodes, 1)
-    # a LazyMAPPO exists only once its module (which needs PettingZoo) is imported: no import here otherwise
-    mappo_module = sys.modules.get("sb3_lazyact.mappo.mappo")
-    if mappo_module is not None and isinstance(model, mappo_module.LazyMAPPO):
-        from sb3_lazyact.mappo.evaluation import evaluate_lazy_mappo
-
-        if not callable(env) or isinstance(env, (gym.Env, VecEnv)):
-            raise TypeError(
-                f"env must be a function returning a new PettingZoo ParallelEnv for a LazyMAPPO model, got {env!r}"
-            )
+    # A model that runs its own queues (LazyMAPPO: per agent) says so with an ``evaluate_lazy`` method; this layer
+    # knows no algorithm
+    evaluate_lazy = getattr(model, "evaluate_lazy", None)
+    if callable(evaluate_lazy):
         if quantize or acting_policy is not None or not use_actor_module:
-            raise ValueError("quantize, acting_policy and use_actor_module=False are not supported for LazyMAPPO models")
-        result = evaluate_lazy_mappo(
-            model, env, n_eval_episodes=n_eval_episodes, deterministic=deterministic, count_flops=count_flops
-        )
+            raise ValueError(
+                f"quantize, acting_policy and use_actor_module=False are not supported for {type(model).__name__} models"
+            )
+        result = evaluate_lazy(env, n_eval_episodes=n_eval_episodes, deterministic=deterministic, count_flops=count_flops)
         if not return_episode_rewards:
             del result["episode_rewards"], result["episode_lengths"]
         return result

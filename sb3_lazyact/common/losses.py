@@ -1,6 +1,9 @@
-"""The policy loss LazyPPO and LazyMAPPO share."""
+"""The loss LazyPPO and LazyMAPPO share: factored clipped policy loss, two entropies, two value losses."""
+
+from typing import NamedTuple, Protocol
 
 import torch as th
+from torch.nn import functional as F
 
 
 def standardize(values: th.Tensor) -> th.Tensor:
@@ -57,3 +60,151 @@ def clipped_surrogate_loss(
         loss = loss - th.min(advantages * ratio, advantages * clipped).mean()
         clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
     return loss, clip_fractions
+
+
+class LazySamples(Protocol):
+    """What :func:`lazy_ppo_loss` reads from a mini-batch (the rollout buffers' samples of both algorithms have it)."""
+
+    old_values: th.Tensor
+    old_cost_values: th.Tensor
+    old_skip_log_prob: th.Tensor
+    advantages: th.Tensor
+    returns: th.Tensor
+    cost_advantages: th.Tensor
+    cost_returns: th.Tensor
+
+
+class LossCoefficients(NamedTuple):
+    """
+    The settings of :func:`lazy_ppo_loss`.
+
+    :param clip_range: PPO's clipping range of the probability ratios
+    :param ent_coef: Weight of the action factor's entropy
+    :param skip_ent_coef: Weight of the skip factor's entropy
+    :param vf_coef: Weight of the reward value loss
+    :param cost_vf_coef: Weight of the cost value loss
+    :param normalize_advantage: Standardise each policy term's advantages over the mini-batch
+    :param factored: Clip the skip and action factors separately (see :func:`lazy_ppo_loss`); False: one joint term
+    :param standardize_lagrangian_terms: Standardise A_R and A_C before combining them (see
+        :func:`lagrangian_advantage`)
+    :param clip_range_vf: Clip both value predictions to ``old +- clip_range_vf`` (None: no clipping)
+    """
+
+    clip_range: float
+    ent_coef: float
+    skip_ent_coef: float
+    vf_coef: float
+    cost_vf_coef: float
+    normalize_advantage: bool = True
+    factored: bool = True
+    standardize_lagrangian_terms: bool = False
+    clip_range_vf: float | None = None
+
+
+class LazyLoss(NamedTuple):
+    """The loss of one mini-batch and its parts (tensors), with the clip fraction of each policy term."""
+
+    loss: th.Tensor
+    policy_loss: th.Tensor
+    value_loss: th.Tensor
+    cost_value_loss: th.Tensor
+    entropy_loss: th.Tensor
+    skip_entropy_loss: th.Tensor
+    clip_fractions: list[float]
+
+
+def _clipped_value(values: th.Tensor, old_values: th.Tensor, clip_range_vf: float | None) -> th.Tensor:
+    if clip_range_vf is None:
+        return values
+    return old_values + th.clamp(values - old_values, -clip_range_vf, clip_range_vf)
+
+
+def lazy_ppo_loss(
+    samples: LazySamples,
+    old_action_log_prob: th.Tensor,
+    skip_log_prob: th.Tensor,
+    action_log_prob: th.Tensor,
+    skip_entropy: th.Tensor,
+    action_entropy: th.Tensor,
+    values: th.Tensor,
+    cost_values: th.Tensor,
+    alpha: float,
+    coefficients: LossCoefficients,
+    old_log_prob: th.Tensor | None = None,
+) -> LazyLoss:
+    """
+    The LazyAct PPO loss of one mini-batch of decisions:
+
+    ``L = L_pi + ent_coef * (-H_a) + skip_ent_coef * (-H_k) + vf_coef * MSE(R, V) + cost_vf_coef * MSE(C_ret, C)``.
+
+    Factored (``coefficients.factored``): ``L_pi`` is the clipped surrogate of the skip factor ``pi_k(k | s)``
+    with the Lagrangian advantage ``(A_R - alpha A_C) / (1 + alpha)`` plus that of the action factor
+    ``pi_a(a | s, k)`` with ``A_R`` alone (the decision cost depends on k only, so its advantage would only add
+    variance to the action's gradient); otherwise one clipped ratio of the joint probability with the
+    Lagrangian advantage (the LazyAct paper's form).
+
+    :param samples: The mini-batch: old values, old skip log-probability, advantages and returns of both critics
+    :param old_action_log_prob: ``log pi_a(a | s, k)`` when the decision was made
+    :param skip_log_prob: ``log pi_k(k | s)`` under the current policy
+    :param action_log_prob: ``log pi_a(a | s, k)`` under the current policy
+    :param skip_entropy: Entropy of the skip factor, per decision
+    :param action_entropy: Entropy of the action factor, per decision
+    :param values: V under the current critic, shape ``(batch,)``
+    :param cost_values: C under the current critic, shape ``(batch,)``
+    :param alpha: The Lagrange multiplier
+    :param coefficients: Clipping and loss weights
+    :param old_log_prob: ``log pi(k, a | s)`` when the decision was made, for the joint term; default
+        ``old_skip_log_prob + old_action_log_prob``
+    :return: The loss and its parts
+    """
+    reward_advantages = samples.advantages
+    lagrangian_advantages = lagrangian_advantage(
+        reward_advantages, samples.cost_advantages, alpha, coefficients.standardize_lagrangian_terms
+    )
+    if coefficients.factored:
+        terms = [
+            (skip_log_prob - samples.old_skip_log_prob, lagrangian_advantages),
+            (action_log_prob - old_action_log_prob, reward_advantages),
+        ]
+    else:
+        if old_log_prob is None:
+            old_log_prob = samples.old_skip_log_prob + old_action_log_prob
+        terms = [(skip_log_prob + action_log_prob - old_log_prob, lagrangian_advantages)]
+    policy_loss, clip_fractions = clipped_surrogate_loss(terms, coefficients.clip_range, coefficients.normalize_advantage)
+    values_pred = _clipped_value(values, samples.old_values, coefficients.clip_range_vf)
+    cost_values_pred = _clipped_value(cost_values, samples.old_cost_values, coefficients.clip_range_vf)
+    value_loss = F.mse_loss(samples.returns, values_pred)
+    cost_value_loss = F.mse_loss(samples.cost_returns, cost_values_pred)
+    entropy_loss = -th.mean(action_entropy)
+    skip_entropy_loss = -th.mean(skip_entropy)
+    loss = (
+        policy_loss
+        + coefficients.ent_coef * entropy_loss
+        + coefficients.skip_ent_coef * skip_entropy_loss
+        + coefficients.vf_coef * value_loss
+        + coefficients.cost_vf_coef * cost_value_loss
+    )
+    return LazyLoss(loss, policy_loss, value_loss, cost_value_loss, entropy_loss, skip_entropy_loss, clip_fractions)
+
+
+class LossLog:
+    """The parts of :class:`LazyLoss` over the mini-batches of one ``train()`` call, as floats, for logging."""
+
+    def __init__(self) -> None:
+        self.policy_losses: list[float] = []
+        self.value_losses: list[float] = []
+        self.cost_value_losses: list[float] = []
+        self.entropy_losses: list[float] = []
+        self.skip_entropy_losses: list[float] = []
+        self.clip_fractions: list[float] = []
+
+    def add(self, loss: LazyLoss) -> None:
+        """
+        :param loss: One mini-batch's loss
+        """
+        self.policy_losses.append(loss.policy_loss.item())
+        self.value_losses.append(loss.value_loss.item())
+        self.cost_value_losses.append(loss.cost_value_loss.item())
+        self.entropy_losses.append(loss.entropy_loss.item())
+        self.skip_entropy_losses.append(loss.skip_entropy_loss.item())
+        self.clip_fractions.extend(loss.clip_fractions)

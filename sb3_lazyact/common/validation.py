@@ -94,6 +94,22 @@ def check_cost_settings(cost_type: Any, cost_horizon: Any) -> tuple[str, str]:
     return cost_type, cost_horizon
 
 
+def check_lazy_settings(cost_type: Any, cost_horizon: Any, trainable: Any, skip_lr_scale: Any) -> tuple[str, str, str, float]:
+    """
+    Check the settings every lazy algorithm has: what a decision costs (see :func:`check_cost_settings`), what
+    trains and how fast the skip head learns.
+
+    :param cost_type: ``"ratio"`` or ``"constant"``
+    :param cost_horizon: ``"myopic"`` or ``"discounted"``
+    :param trainable: ``"all"`` or ``"heads"``
+    :param skip_lr_scale: Finite > 0, the factor of the skip head's learning rate
+    :return: ``(cost_type, cost_horizon, trainable, skip_lr_scale)``
+    """
+    cost_type, cost_horizon = check_cost_settings(cost_type, cost_horizon)
+    trainable = check_choice("trainable", trainable, TRAINABLE_CHOICES)
+    return cost_type, cost_horizon, trainable, check_positive_float("skip_lr_scale", skip_lr_scale)
+
+
 def _is_real(value: Any) -> bool:
     return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
 

@@ -8,29 +8,20 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.logger import Logger, configure
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.utils import explained_variance, safe_mean
-from torch.nn import functional as F
+from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_lazyact.common.lagrangian import (
-    LagrangianCallback,
-    PIDLagrangianCallback,
-    make_lagrangian_callback,
-    skip_ratio,
-)
-from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
-from sb3_lazyact.common.validation import (
-    TRAINABLE_CHOICES,
-    check_choice,
-    check_cost_settings,
-    check_int_at_least,
-    check_positive_float,
-    check_ppo_arguments,
-)
+from sb3_lazyact.common.lagrangian import LagrangianCallback, PIDLagrangianCallback, make_lagrangian_callback
+from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
+from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
+from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
+from sb3_lazyact.common.validation import check_int_at_least, check_lazy_settings, check_ppo_arguments
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
 from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
@@ -182,7 +173,7 @@ class PendingDecision:
     steps: int = 0
 
 
-class LazyMAPPO:
+class LazyMAPPO(LazyAlgorithmMixin):
     """
     MAPPO (centralised critic, decentralised actors sharing their parameters) with LazyAct skip heads, on a
     PettingZoo ParallelEnv with homogeneous agents.
@@ -308,28 +299,14 @@ class LazyMAPPO:
         check_int_at_least("n_steps", n_steps, 1, "primitive steps per env per rollout")
         check_int_at_least("batch_size", batch_size, 2)
         check_ppo_arguments(
-            learning_rate=learning_rate,
-            n_epochs=n_epochs,
-            gae_lambda=gae_lambda,
-            clip_range=clip_range,
-            ent_coef=ent_coef,
-            skip_ent_coef=skip_ent_coef,
-            vf_coef=vf_coef,
-            cost_vf_coef=cost_vf_coef,
-            max_grad_norm=max_grad_norm,
+            learning_rate, n_epochs, gae_lambda, clip_range, ent_coef, skip_ent_coef, vf_coef, cost_vf_coef, max_grad_norm
         )
         self.lagrangian_callback = make_lagrangian_callback(
-            target_skip_ratio,
-            self.max_skip,
-            alpha_lr=alpha_lr,
-            update_interval=alpha_update_interval,
-            initial_alpha=initial_alpha,
-            alpha_kp=alpha_kp,
-            alpha_kd=alpha_kd,
+            target_skip_ratio, self.max_skip, alpha_lr, alpha_update_interval, initial_alpha, alpha_kp, alpha_kd
         )
-        self.cost_type, self.cost_horizon = check_cost_settings(cost_type, cost_horizon)
-        self.skip_lr_scale = check_positive_float("skip_lr_scale", skip_lr_scale)
-        self.trainable = check_choice("trainable", trainable, TRAINABLE_CHOICES)
+        self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
+            cost_type, cost_horizon, trainable, skip_lr_scale
+        )
         if isinstance(policy, str):
             if policy != "MlpPolicy":
                 raise ValueError(f"policy must be 'MlpPolicy' or a LazyMAPPOPolicy class, got {policy!r}")
@@ -405,19 +382,11 @@ class LazyMAPPO:
             use_agent_id=use_agent_id,
             **(policy_kwargs or {}),
         ).to(self.device)
-        trainable_params = self.trainable_parameters()
-        trainable_ids = {id(p) for p in trainable_params}
-        for param in self.policy.parameters():
-            param.requires_grad_(id(param) in trainable_ids)
-        skip_ids = {id(p) for p in self.policy.skip_net.parameters()}
+        # Freeze what ``trainable`` leaves out; the skip head learns at skip_lr_scale times the learning rate
         self.optimizer = th.optim.Adam(
-            [
-                {"params": [p for p in trainable_params if id(p) not in skip_ids], "lr": learning_rate},
-                {"params": list(self.policy.skip_net.parameters()), "lr": learning_rate * self.skip_lr_scale},
-            ],
-            lr=learning_rate,
-            eps=1e-5,
+            lazy_parameter_groups(self.policy, self.trainable, self.skip_lr_scale), lr=learning_rate, eps=1e-5
         )
+        set_learning_rate(self.optimizer, learning_rate)
         self.value_normalizer = RunningMeanStd(shape=())
         self.rollout_buffer = MAPPODecisionBuffer(self.gamma, gae_lambda, self.device)
         self.num_timesteps = 0
@@ -432,16 +401,6 @@ class LazyMAPPO:
         self.ep_info_buffer: deque[dict[str, float]] = deque(maxlen=100)
         self._needs_reset = True
         self._logger: Logger | None = None
-
-    def trainable_parameters(self) -> list[th.nn.Parameter]:
-        """:return: The parameters the optimiser updates (see ``trainable``)"""
-        if self.trainable == "all":
-            return list(self.policy.parameters())
-        heads = [self.policy.skip_net, self.policy.action_net, self.policy.value_net, self.policy.cost_value_net]
-        params = [p for head in heads for p in head.parameters()]
-        if self.policy.log_std is not None:
-            params.append(self.policy.log_std)
-        return params
 
     @classmethod
     def from_mappo(
@@ -518,21 +477,6 @@ class LazyMAPPO:
         return model
 
     # ------------------------------------------------------------------ properties
-    @property
-    def alpha(self) -> float:
-        """The current Lagrange multiplier."""
-        return self.lagrangian_callback.alpha
-
-    @property
-    def target_skip_ratio(self) -> float:
-        """eps."""
-        return self.lagrangian_callback.target_skip_ratio
-
-    @property
-    def num_decisions(self) -> int:
-        """Agent decisions (actor inference rows) made in training so far."""
-        return self._num_decisions
-
     @property
     def logger(self) -> Logger:
         """SB3 logger (stdout when ``verbose >= 1``, nothing otherwise, unless set with :meth:`set_logger`)."""
@@ -622,12 +566,9 @@ class LazyMAPPO:
             ``cost_horizon="discounted"``)
         """
         reward = pending.reward
-        cost = 1.0 - (1.0 - self.target_skip_ratio) * pending.steps if self.cost_type == "ratio" else 1.0
+        cost = decision_cost(1.0, pending.steps, self.cost_type, self.target_skip_ratio)
         if bootstrap is not None:
-            discount = self.gamma**pending.steps
-            reward += discount * bootstrap[0]
-            if self.cost_horizon == "discounted":
-                cost += discount * bootstrap[1]
+            reward, cost = bootstrap_truncation(reward, cost, self.gamma**pending.steps, *bootstrap, self.cost_horizon)
         self.rollout_buffer.add(
             observation=pending.observation,
             critic_input=pending.critic_input,
@@ -800,62 +741,45 @@ class LazyMAPPO:
         if self.normalize_value:
             self.value_normalizer.update(buffer.data["returns"].astype(np.float64))
         value_scale = self._value_scale() if self.normalize_value else None
+        coefficients = self._loss_coefficients(self.clip_range)
         alpha = self.alpha
         self.policy.train()
-        pg_losses, value_losses, cost_value_losses, entropies, skip_entropies, clip_fractions = [], [], [], [], [], []
+        losses = LossLog()
         for _ in range(self.n_epochs):
             for batch in buffer.get(self.batch_size, value_scale):
                 skip_log_prob, action_log_prob, skip_entropy, action_entropy = self.policy.evaluate_actions(
                     batch.observations, batch.actions, batch.masks
                 )
                 values, cost_values = self.policy.values(batch.critic_inputs)
-                reward_advantages = batch.advantages
-                lagrangian_advantages = lagrangian_advantage(reward_advantages, batch.cost_advantages, alpha)
-                policy_loss, term_clip_fractions = clipped_surrogate_loss(
-                    [
-                        (skip_log_prob - batch.old_skip_log_prob, lagrangian_advantages),
-                        (action_log_prob - batch.old_action_log_prob, reward_advantages),
-                    ],
-                    self.clip_range,
-                    self.normalize_advantage,
-                )
-                clip_fractions.extend(term_clip_fractions)
-                value_loss = F.mse_loss(values, batch.returns)
-                cost_value_loss = F.mse_loss(cost_values, batch.cost_returns)
-                entropy_loss = -action_entropy.mean()
-                skip_entropy_loss = -skip_entropy.mean()
-                loss = (
-                    policy_loss
-                    + self.ent_coef * entropy_loss
-                    + self.skip_ent_coef * skip_entropy_loss
-                    + self.vf_coef * value_loss
-                    + self.cost_vf_coef * cost_value_loss
+                lazy_loss = lazy_ppo_loss(
+                    batch,
+                    batch.old_action_log_prob,
+                    skip_log_prob,
+                    action_log_prob,
+                    skip_entropy,
+                    action_entropy,
+                    values,
+                    cost_values,
+                    alpha,
+                    coefficients,
                 )
                 self.optimizer.zero_grad()
-                loss.backward()
+                lazy_loss.loss.backward()
                 th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
                 self.optimizer.step()
                 self._n_gradient_steps += 1
-                pg_losses.append(policy_loss.item())
-                value_losses.append(value_loss.item())
-                cost_value_losses.append(cost_value_loss.item())
-                entropies.append(-entropy_loss.item())
-                skip_entropies.append(-skip_entropy_loss.item())
+                losses.add(lazy_loss)
             self._n_updates += 1
         self.policy.eval()
         data = buffer.data
-        self.logger.record("train/policy_gradient_loss", safe_mean(pg_losses))
-        self.logger.record("train/value_loss", safe_mean(value_losses))
-        self.logger.record("train/entropy", safe_mean(entropies))
-        self.logger.record("train/skip_entropy", safe_mean(skip_entropies))
-        self.logger.record("train/clip_fraction", safe_mean(clip_fractions))
+        self.logger.record("train/policy_gradient_loss", safe_mean(losses.policy_losses))
+        self.logger.record("train/value_loss", safe_mean(losses.value_losses))
+        self.logger.record("train/entropy", -safe_mean(losses.entropy_losses))
+        self.logger.record("train/skip_entropy", -safe_mean(losses.skip_entropy_losses))
+        self.logger.record("train/clip_fraction", safe_mean(losses.clip_fractions))
         self.logger.record("train/explained_variance", float(explained_variance(data["values"], data["returns"])))
         self.logger.record("train/n_updates", self._n_updates)
-        self.logger.record("lazyact/skip_ratio", skip_ratio(data["primitive_steps"]))
-        self.logger.record("lazyact/alpha", self.alpha)
-        self.logger.record("lazyact/decisions", self._num_decisions)
-        self.logger.record("lazyact/gradient_steps", self._n_gradient_steps)
-        self.logger.record("lazyact/cost_value_loss", safe_mean(cost_value_losses))
+        self._record_lazyact(data["primitive_steps"], losses.cost_value_losses)
 
     def learn(
         self: SelfLazyMAPPO, total_timesteps: int, log_interval: int = 1, reset_num_timesteps: bool = True
@@ -913,6 +837,30 @@ class LazyMAPPO:
             agent: (round(float(flat[0])), decode_inner_action(flat[1:], self.env.action_space))
             for agent, flat in zip(agents, actions_np, strict=True)
         }
+
+    def evaluate_lazy(
+        self, env_fn: Callable[[], Any], n_eval_episodes: int = 10, deterministic: bool = True, count_flops: bool = True
+    ) -> dict[str, Any]:
+        """
+        Evaluate with per-agent action queues (:func:`sb3_lazyact.mappo.evaluate_lazy_mappo`); this is how
+        :func:`sb3_lazyact.evaluate_lazy_policy` evaluates a LazyMAPPO model.
+
+        :param env_fn: Returns a new PettingZoo ParallelEnv of the kind the model was trained on
+        :param n_eval_episodes: Episodes to run
+        :param deterministic: Modes of the skip and action distributions instead of samples
+        :param count_flops: Count the FLOPs of one agent's actor forward
+        :return: See :func:`sb3_lazyact.mappo.evaluate_lazy_mappo`
+        :raises TypeError: if ``env_fn`` is a gymnasium env or a VecEnv (or not callable)
+        """
+        from sb3_lazyact.mappo.evaluation import evaluate_lazy_mappo  # it imports this module
+
+        if not callable(env_fn) or isinstance(env_fn, (gym.Env, VecEnv)):
+            raise TypeError(
+                f"env must be a function returning a new PettingZoo ParallelEnv for a LazyMAPPO model, got {env_fn!r}"
+            )
+        return evaluate_lazy_mappo(
+            self, env_fn, n_eval_episodes=n_eval_episodes, deterministic=deterministic, count_flops=count_flops
+        )
 
     def _space_signature(self) -> dict[str, Any]:
         # What a saved model must find again in the env it is loaded with
@@ -979,10 +927,10 @@ class LazyMAPPO:
             raise ValueError(f"env mismatch: the model in {path} was saved with {differences}")
         model.policy.load_state_dict(data["policy"])
         model.optimizer.load_state_dict(data["optimizer"])
-        # load_state_dict brings back the saved learning rates: the model's own (possibly overridden) ones apply
-        learning_rate = float(model.learning_rate)
-        for group, lr in zip(model.optimizer.param_groups, (learning_rate, learning_rate * model.skip_lr_scale), strict=True):
-            group["lr"] = lr
+        # load_state_dict brings back the saved learning rates and scales: the model's own (possibly overridden) ones apply
+        for group, lr_scale in zip(model.optimizer.param_groups, (1.0, model.skip_lr_scale), strict=True):
+            group["lr_scale"] = lr_scale
+        set_learning_rate(model.optimizer, float(model.learning_rate))
         restore_multiplier_state(
             model.lagrangian_callback,
             data["lagrangian"],

@@ -32,25 +32,14 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, explained_variance, obs_as_tensor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack, VecNormalize, unwrap_vec_wrapper
-from torch.nn import functional as F
 
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
-from sb3_lazyact.common.lagrangian import (
-    LagrangianCallback,
-    check_target_skip_ratio,
-    make_lagrangian_callback,
-    skip_ratio,
-)
-from sb3_lazyact.common.losses import clipped_surrogate_loss, lagrangian_advantage
+from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, make_lagrangian_callback
+from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
-from sb3_lazyact.common.validation import (
-    TRAINABLE_CHOICES,
-    check_choice,
-    check_cost_settings,
-    check_int_at_least,
-    check_positive_float,
-    check_ppo_arguments,
-)
+from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
+from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
+from sb3_lazyact.common.validation import check_int_at_least, check_lazy_settings, check_ppo_arguments
 from sb3_lazyact.common.wrappers import (
     LAZYACT_INFO_KEY,
     LazyActWrapper,
@@ -61,6 +50,19 @@ from sb3_lazyact.common.wrappers import (
 from sb3_lazyact.ppo.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
 
 SelfLazyPPO = TypeVar("SelfLazyPPO", bound="LazyPPO")
+
+# Arguments a LazyPPO takes over from the PPO it starts from (from_ppo), unless overridden; n_steps and batch_size
+# are converted from primitive steps to decisions
+PPO_INHERITED_ARGUMENTS = (
+    "gamma",
+    "gae_lambda",
+    "n_epochs",
+    "learning_rate",
+    "clip_range",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+)
 
 _PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
     ActorCriticPolicy: "MlpPolicy",
@@ -90,7 +92,7 @@ def _unwrapped_description(env: VecEnv) -> str:
     )
 
 
-class LazyPPO(OnPolicyAlgorithm):
+class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     """
     Proximal Policy Optimization with LazyAct: at each decision state the policy picks a skip length
     ``k in {0..max_skip}`` and an action conditioned on it; the action is repeated ``k + 1`` times and no
@@ -196,8 +198,9 @@ class LazyPPO(OnPolicyAlgorithm):
             )
         self.max_skip = check_max_skip(max_skip)
         gamma = check_gamma(gamma)
-        self.cost_type, self.cost_horizon = check_cost_settings(cost_type, cost_horizon)
-        self.trainable = check_choice("trainable", trainable, TRAINABLE_CHOICES)
+        self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
+            cost_type, cost_horizon, trainable, skip_lr_scale
+        )
         check_ppo_arguments(
             learning_rate=learning_rate,
             n_epochs=n_epochs,
@@ -235,7 +238,6 @@ class LazyPPO(OnPolicyAlgorithm):
         self.skip_ent_coef = skip_ent_coef
         self.factored_policy_loss = factored_policy_loss
         self.standardize_lagrangian_terms = standardize_lagrangian_terms
-        self.skip_lr_scale = check_positive_float("skip_lr_scale", skip_lr_scale)
         self.cost_vf_coef = cost_vf_coef
         self._n_gradient_steps = 0
         self._num_decisions = 0
@@ -409,72 +411,31 @@ class LazyPPO(OnPolicyAlgorithm):
         if self.clip_range_vf is not None:
             self.clip_range_vf = FloatSchedule(self.clip_range_vf)
 
-    def trainable_parameters(self) -> list[th.nn.Parameter]:
-        """
-        :return: The parameters the optimiser updates (see ``trainable``)
-        """
-        if self.trainable == "all":
-            return list(self.policy.parameters())
-        heads = [self.policy.skip_net, self.policy.action_net, self.policy.value_net, self.policy.cost_value_net]
-        params = [p for head in heads for p in head.parameters()]
-        if self.policy.log_std is not None:
-            params.append(self.policy.log_std)
-        return params
-
     def _apply_trainable(self) -> None:
-        trainable = self.trainable_parameters()
-        trainable_ids = {id(p) for p in trainable}
-        for param in self.policy.parameters():
-            param.requires_grad_(id(param) in trainable_ids)
-        skip_ids = {id(p) for p in self.policy.skip_net.parameters()}
-        groups = [
-            {"params": [p for p in trainable if id(p) not in skip_ids], "lr_scale": 1.0},
-            {"params": [p for p in trainable if id(p) in skip_ids], "lr_scale": self.skip_lr_scale},
-        ]
+        # Freeze what ``trainable`` leaves out; a new optimiser with the skip head's learning-rate group
+        groups = lazy_parameter_groups(self.policy, self.trainable, self.skip_lr_scale)
         self.policy.optimizer = self.policy.optimizer_class(  # type: ignore[call-arg]
             groups, lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
         )
-        self._set_learning_rate(self.policy.optimizer, self.lr_schedule(1))
-
-    @staticmethod
-    def _set_learning_rate(optimizer: th.optim.Optimizer, learning_rate: float) -> None:
-        for group in optimizer.param_groups:
-            group["lr"] = learning_rate * group.get("lr_scale", 1.0)
+        set_learning_rate(self.policy.optimizer, self.lr_schedule(1))
 
     def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
         """Set the scheduled learning rate, times ``skip_lr_scale`` for the skip head's parameter group."""
         learning_rate = self.lr_schedule(self._current_progress_remaining)
         self.logger.record("train/learning_rate", learning_rate)
         for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
-            self._set_learning_rate(optimizer, learning_rate)
-
-    @property
-    def alpha(self) -> float:
-        """The current Lagrange multiplier."""
-        return self.lagrangian_callback.alpha
-
-    @property
-    def target_skip_ratio(self) -> float:
-        """eps, the skip ratio the constraint asks for."""
-        return self.lagrangian_callback.target_skip_ratio
-
-    @property
-    def num_decisions(self) -> int:
-        """Decisions (network inferences) made in training so far."""
-        return self._num_decisions
+            set_learning_rate(optimizer, learning_rate)
 
     def decision_costs(self, infos: list[dict[str, Any]], primitive_steps: np.ndarray) -> np.ndarray:
         """
-        Constraint cost of each decision.
+        Constraint cost of each decision (see :func:`sb3_lazyact.common.semi_mdp.decision_cost`).
 
         :param infos: Infos of the VecEnv step (``info["lazyact"]["cost"]`` is the inference spent)
         :param primitive_steps: n of each decision
         :return: ``cost - (1 - eps) * n`` for ``cost_type="ratio"``, ``cost`` for ``"constant"``
         """
         costs = np.array([info[LAZYACT_INFO_KEY]["cost"] for info in infos], dtype=np.float32)
-        if self.cost_type == "ratio":
-            costs = costs - (1.0 - self.target_skip_ratio) * primitive_steps.astype(np.float32)
-        return costs
+        return decision_cost(costs, primitive_steps.astype(np.float32), self.cost_type, self.target_skip_ratio)
 
     def collect_rollouts(  # type: ignore[override]
         self,
@@ -533,10 +494,14 @@ class LazyPPO(OnPolicyAlgorithm):
                     terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
                     with th.no_grad():
                         terminal_value, terminal_cost_value = self.policy.predict_values_and_costs(terminal_obs)  # type: ignore[arg-type]
-                    rewards[idx] += discounts[idx] * terminal_value[0].item()
-                    if self.cost_horizon == "discounted":
-                        # A myopic cost critic charges each decision only its own cost: nothing to bootstrap
-                        costs[idx] += discounts[idx] * terminal_cost_value[0].item()
+                    rewards[idx], costs[idx] = bootstrap_truncation(
+                        rewards[idx],
+                        costs[idx],
+                        discounts[idx],
+                        terminal_value[0].item(),
+                        terminal_cost_value[0].item(),
+                        self.cost_horizon,
+                    )
 
             rollout_buffer.add(
                 self._last_obs,  # type: ignore[arg-type]
@@ -565,17 +530,22 @@ class LazyPPO(OnPolicyAlgorithm):
         return True
 
     def train(self) -> None:
-        """Update the policy and both critics on the current rollout buffer."""
+        """Update the policy and both critics on the rollout buffer (:func:`~sb3_lazyact.common.losses.lazy_ppo_loss`)."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
+        clip_range_vf = None
         if self.clip_range_vf is not None:
             clip_range_vf = self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
+        coefficients = self._loss_coefficients(
+            clip_range,
+            factored=self.factored_policy_loss,
+            standardize_lagrangian_terms=self.standardize_lagrangian_terms,
+            clip_range_vf=clip_range_vf,
+        )
         alpha = self.alpha
 
-        entropy_losses, skip_entropy_losses = [], []
-        pg_losses, value_losses, cost_value_losses = [], [], []
-        clip_fractions = []
+        losses = LossLog()
         approx_kl_divs: list[float] = []
         continue_training = True
         for epoch in range(self.n_epochs):
@@ -584,56 +554,24 @@ class LazyPPO(OnPolicyAlgorithm):
                 values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = (
                     self.policy.evaluate_actions(rollout_data.observations, rollout_data.actions)
                 )
-                values = values.flatten()
-                cost_values = cost_values.flatten()
-                log_prob = skip_log_prob + action_log_prob
-                reward_advantages = rollout_data.advantages
-                lagrangian_advantages = lagrangian_advantage(
-                    reward_advantages, rollout_data.cost_advantages, alpha, self.standardize_lagrangian_terms
+                lazy_loss = lazy_ppo_loss(
+                    rollout_data,
+                    rollout_data.old_log_prob - rollout_data.old_skip_log_prob,
+                    skip_log_prob,
+                    action_log_prob,
+                    skip_entropy,
+                    action_entropy,
+                    values.flatten(),
+                    cost_values.flatten(),
+                    alpha,
+                    coefficients,
+                    old_log_prob=rollout_data.old_log_prob,
                 )
-                if self.factored_policy_loss:
-                    # The decision cost depends on k only: the action factor learns from the reward advantage,
-                    # the skip factor from the Lagrangian one; each factor has its own clipped ratio
-                    old_action_log_prob = rollout_data.old_log_prob - rollout_data.old_skip_log_prob
-                    terms = [
-                        (skip_log_prob - rollout_data.old_skip_log_prob, lagrangian_advantages),
-                        (action_log_prob - old_action_log_prob, reward_advantages),
-                    ]
-                else:
-                    terms = [(log_prob - rollout_data.old_log_prob, lagrangian_advantages)]
-                policy_loss, term_clip_fractions = clipped_surrogate_loss(terms, clip_range, self.normalize_advantage)
-                clip_fractions.extend(term_clip_fractions)
-                pg_losses.append(policy_loss.item())
-
-                if self.clip_range_vf is None:
-                    values_pred, cost_values_pred = values, cost_values
-                else:
-                    values_pred = rollout_data.old_values + th.clamp(
-                        values - rollout_data.old_values, -clip_range_vf, clip_range_vf
-                    )
-                    cost_values_pred = rollout_data.old_cost_values + th.clamp(
-                        cost_values - rollout_data.old_cost_values, -clip_range_vf, clip_range_vf
-                    )
-                value_loss = F.mse_loss(rollout_data.returns, values_pred)
-                cost_value_loss = F.mse_loss(rollout_data.cost_returns, cost_values_pred)
-                value_losses.append(value_loss.item())
-                cost_value_losses.append(cost_value_loss.item())
-
-                entropy_loss = -th.mean(action_entropy)
-                skip_entropy_loss = -th.mean(skip_entropy)
-                entropy_losses.append(entropy_loss.item())
-                skip_entropy_losses.append(skip_entropy_loss.item())
-
-                loss = (
-                    policy_loss
-                    + self.ent_coef * entropy_loss
-                    + self.skip_ent_coef * skip_entropy_loss
-                    + self.vf_coef * value_loss
-                    + self.cost_vf_coef * cost_value_loss
-                )
+                losses.add(lazy_loss)
+                loss = lazy_loss.loss
 
                 with th.no_grad():
-                    log_ratio = log_prob - rollout_data.old_log_prob
+                    log_ratio = skip_log_prob + action_log_prob - rollout_data.old_log_prob
                     approx_kl_div = th.mean((th.exp(log_ratio) - 1) - log_ratio).cpu().numpy()
                     approx_kl_divs.append(float(approx_kl_div))
                 if self.target_kl is not None and approx_kl_div > 1.5 * self.target_kl:
@@ -653,27 +591,21 @@ class LazyPPO(OnPolicyAlgorithm):
                 break
 
         explained_var = explained_variance(self.rollout_buffer.values.flatten(), self.rollout_buffer.returns.flatten())
-        steps = self.rollout_buffer.primitive_steps
-        self.logger.record("train/entropy_loss", np.mean(entropy_losses))
-        self.logger.record("train/skip_entropy_loss", np.mean(skip_entropy_losses))
-        self.logger.record("train/policy_gradient_loss", np.mean(pg_losses))
-        self.logger.record("train/value_loss", np.mean(value_losses))
+        self.logger.record("train/entropy_loss", np.mean(losses.entropy_losses))
+        self.logger.record("train/skip_entropy_loss", np.mean(losses.skip_entropy_losses))
+        self.logger.record("train/policy_gradient_loss", np.mean(losses.policy_losses))
+        self.logger.record("train/value_loss", np.mean(losses.value_losses))
         self.logger.record("train/approx_kl", np.mean(approx_kl_divs))
-        self.logger.record("train/clip_fraction", np.mean(clip_fractions))
+        self.logger.record("train/clip_fraction", np.mean(losses.clip_fractions))
         self.logger.record("train/loss", loss.item())
         self.logger.record("train/explained_variance", explained_var)
         if self.policy.log_std is not None:
             self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/clip_range", clip_range)
-        if self.clip_range_vf is not None:
+        if clip_range_vf is not None:
             self.logger.record("train/clip_range_vf", clip_range_vf)
-        self.logger.record("lazyact/skip_ratio", skip_ratio(steps.flatten()))
-        self.logger.record("lazyact/mean_skip", float(np.mean(steps) - 1.0))
-        self.logger.record("lazyact/alpha", alpha)
-        self.logger.record("lazyact/decisions", self._num_decisions)
-        self.logger.record("lazyact/gradient_steps", self._n_gradient_steps)
-        self.logger.record("lazyact/cost_value_loss", np.mean(cost_value_losses))
+        self._record_lazyact(self.rollout_buffer.primitive_steps.flatten(), losses.cost_value_losses)
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         user_callbacks: list[BaseCallback] = []
@@ -876,18 +808,9 @@ class LazyPPO(OnPolicyAlgorithm):
                 )
         # PPO's n_steps counts primitive steps, LazyPPO's decisions: at the target a decision spans 1 / (1 - eps)
         decision_fraction = 1.0 - check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
-        inherited = dict(
-            gamma=ppo_model.gamma,
-            gae_lambda=ppo_model.gae_lambda,
-            n_steps=max(1, round(ppo_model.n_steps * decision_fraction)),
-            batch_size=max(2, round(ppo_model.batch_size * decision_fraction)),
-            n_epochs=ppo_model.n_epochs,
-            learning_rate=ppo_model.learning_rate,
-            clip_range=ppo_model.clip_range,
-            ent_coef=ppo_model.ent_coef,
-            vf_coef=ppo_model.vf_coef,
-            max_grad_norm=ppo_model.max_grad_norm,
-        )
+        inherited: dict[str, Any] = {name: getattr(ppo_model, name) for name in PPO_INHERITED_ARGUMENTS}
+        inherited["n_steps"] = max(1, round(ppo_model.n_steps * decision_fraction))
+        inherited["batch_size"] = max(2, round(ppo_model.batch_size * decision_fraction))
         inherited.update(kwargs)
         policy_kwargs = dict(ppo_model.policy_kwargs)
         policy_kwargs.update(inherited.pop("policy_kwargs", None) or {})

@@ -1,0 +1,154 @@
+"""What every lazy algorithm trains and logs: parameter groups, the multiplier's read-outs and ``lazyact/*``."""
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.utils import safe_mean
+from torch import nn
+
+from sb3_lazyact.common.lagrangian import LagrangianCallback, skip_ratio
+from sb3_lazyact.common.losses import LossCoefficients
+
+# The last layers that trainable="heads" fine-tunes (plus log_std for continuous actions)
+HEAD_NAMES = ("skip_net", "action_net", "value_net", "cost_value_net")
+
+
+def trainable_parameters(policy: nn.Module, trainable: str) -> list[nn.Parameter]:
+    """
+    :param policy: A lazy policy (with ``skip_net``, ``action_net``, ``value_net``, ``cost_value_net`` and
+        ``log_std``, None for discrete actions)
+    :param trainable: ``"all"``: every parameter; ``"heads"``: those of the heads and ``log_std``
+    :return: The parameters the optimiser updates
+    """
+    if trainable == "all":
+        return list(policy.parameters())
+    params = [p for name in HEAD_NAMES for p in getattr(policy, name).parameters()]
+    log_std = getattr(policy, "log_std", None)
+    if log_std is not None:
+        params.append(log_std)
+    return params
+
+
+def lazy_parameter_groups(policy: nn.Module, trainable: str, skip_lr_scale: float) -> list[dict[str, Any]]:
+    """
+    Freeze what ``trainable`` leaves out (``requires_grad=False``) and split the rest into the optimiser's two
+    parameter groups: the skip head learns at ``skip_lr_scale`` times the learning rate (its gradient carries a
+    weaker signal than the action head's: the effect of a skip length shows only in later rewards). Each group
+    holds its factor as ``"lr_scale"``, which :func:`set_learning_rate` applies.
+
+    :param policy: A lazy policy (see :func:`trainable_parameters`)
+    :param trainable: ``"all"`` or ``"heads"``
+    :param skip_lr_scale: Factor of the skip head's learning rate
+    :return: ``[{"params": other trainable parameters, "lr_scale": 1.0}, {"params": skip head, "lr_scale": skip_lr_scale}]``
+    """
+    trainable_params = trainable_parameters(policy, trainable)
+    trainable_ids = {id(p) for p in trainable_params}
+    for param in policy.parameters():
+        param.requires_grad_(id(param) in trainable_ids)
+    skip_ids = {id(p) for p in policy.skip_net.parameters()}
+    return [
+        {"params": [p for p in trainable_params if id(p) not in skip_ids], "lr_scale": 1.0},
+        {"params": [p for p in trainable_params if id(p) in skip_ids], "lr_scale": skip_lr_scale},
+    ]
+
+
+def set_learning_rate(optimizer: th.optim.Optimizer, learning_rate: float) -> None:
+    """
+    Set each parameter group's learning rate to ``learning_rate`` times its ``"lr_scale"`` (1 where it has none).
+
+    :param optimizer: The optimiser (groups from :func:`lazy_parameter_groups`)
+    :param learning_rate: The base learning rate
+    """
+    for group in optimizer.param_groups:
+        group["lr"] = learning_rate * group.get("lr_scale", 1.0)
+
+
+def record_lazyact(
+    logger: Logger,
+    primitive_steps: np.ndarray,
+    alpha: float,
+    decisions: int,
+    gradient_steps: int,
+    cost_value_losses: list[float],
+) -> None:
+    """
+    Log the ``lazyact/*`` keys of one ``train()`` call.
+
+    :param logger: The SB3 logger
+    :param primitive_steps: n of each decision of the rollout
+    :param alpha: The Lagrange multiplier
+    :param decisions: Decisions (inferences) made in training so far
+    :param gradient_steps: Gradient steps so far
+    :param cost_value_losses: The cost critic's loss of each mini-batch
+    """
+    logger.record("lazyact/skip_ratio", skip_ratio(primitive_steps))
+    logger.record("lazyact/mean_skip", float(np.mean(primitive_steps) - 1.0))
+    logger.record("lazyact/alpha", alpha)
+    logger.record("lazyact/decisions", decisions)
+    logger.record("lazyact/gradient_steps", gradient_steps)
+    logger.record("lazyact/cost_value_loss", safe_mean(cost_value_losses))
+
+
+class LazyAlgorithmMixin:
+    """
+    The read-outs and settings that make an algorithm lazy, shared by :class:`sb3_lazyact.LazyPPO` and
+    :class:`sb3_lazyact.LazyMAPPO`. The algorithm provides ``lagrangian_callback``, ``policy``, ``trainable``,
+    ``ent_coef``, ``skip_ent_coef``, ``vf_coef``, ``cost_vf_coef``, ``normalize_advantage``, ``logger`` and the
+    counters ``_num_decisions`` and ``_n_gradient_steps``.
+    """
+
+    lagrangian_callback: LagrangianCallback
+    policy: Any
+    trainable: str
+    ent_coef: float
+    skip_ent_coef: float
+    vf_coef: float
+    cost_vf_coef: float
+    normalize_advantage: bool
+    _num_decisions: int
+    _n_gradient_steps: int
+
+    @property
+    def alpha(self) -> float:
+        """The current Lagrange multiplier."""
+        return self.lagrangian_callback.alpha
+
+    @property
+    def target_skip_ratio(self) -> float:
+        """eps, the skip ratio the constraint asks for."""
+        return self.lagrangian_callback.target_skip_ratio
+
+    @property
+    def num_decisions(self) -> int:
+        """Decisions (network inferences; for several agents, actor rows: one per agent decision) made in training so far."""
+        return self._num_decisions
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """
+        :return: The parameters the optimiser updates (see ``trainable``)
+        """
+        return trainable_parameters(self.policy, self.trainable)
+
+    def _loss_coefficients(self, clip_range: float, **options: Any) -> LossCoefficients:
+        # The loss settings the algorithm holds; ``options`` sets the others (factored, clip_range_vf, ...)
+        return LossCoefficients(
+            clip_range,
+            ent_coef=self.ent_coef,
+            skip_ent_coef=self.skip_ent_coef,
+            vf_coef=self.vf_coef,
+            cost_vf_coef=self.cost_vf_coef,
+            normalize_advantage=self.normalize_advantage,
+            **options,
+        )
+
+    def _record_lazyact(self, primitive_steps: np.ndarray, cost_value_losses: list[float]) -> None:
+        record_lazyact(
+            self.logger,  # type: ignore[attr-defined]
+            primitive_steps,
+            self.alpha,
+            self._num_decisions,
+            self._n_gradient_steps,
+            cost_value_losses,
+        )
