@@ -1,0 +1,101 @@
+"""The shared lazy core: decision cost, truncation bootstrap, parameter groups, settings and the evaluation hook."""
+
+import numpy as np
+import pytest
+import torch as th
+from torch import nn
+
+from sb3_lazyact import evaluate_lazy_policy
+from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
+from sb3_lazyact.common.training import lazy_parameter_groups, set_learning_rate, trainable_parameters
+from sb3_lazyact.common.validation import check_lazy_settings
+
+
+def test_ratio_cost_by_hand():
+    # 1 - (1 - 0.6) * 3 = -0.2
+    assert decision_cost(1.0, 3, "ratio", 0.6) == pytest.approx(-0.2)
+    costs = decision_cost(np.ones(2, dtype=np.float32), np.array([1.0, 4.0], dtype=np.float32), "ratio", 0.75)
+    np.testing.assert_allclose(costs, [0.75, 0.0])
+    assert costs.dtype == np.float32
+
+
+def test_ratio_cost_is_zero_on_average_at_the_target():
+    # n = 1 and 3: skip ratio (0 + 2) / 4 = 0.5, costs 0.5 and -0.5
+    costs = decision_cost(np.ones(2), np.array([1.0, 3.0]), "ratio", 0.5)
+    np.testing.assert_allclose(costs, [0.5, -0.5])
+    assert costs.sum() == 0.0
+
+
+def test_constant_cost_is_the_inference_cost():
+    assert decision_cost(1.0, 7, "constant", 0.8) == 1.0
+
+
+@pytest.mark.parametrize("cost_horizon, expected_cost", [("discounted", 0.5 + 0.81 * 2.0), ("myopic", 0.5)])
+def test_bootstrap_truncation_by_hand(cost_horizon, expected_cost):
+    # gamma = 0.9, n = 2: R + 0.81 V, and c + 0.81 C only for the discounted cost critic
+    reward, cost = bootstrap_truncation(1.0, 0.5, 0.9**2, 10.0, 2.0, cost_horizon)
+    assert reward == pytest.approx(1.0 + 8.1)
+    assert cost == pytest.approx(expected_cost)
+
+
+def test_bootstrap_truncation_keeps_float32_entries():
+    rewards, costs = np.ones(2, dtype=np.float32), np.zeros(2, dtype=np.float32)
+    rewards[0], costs[0] = bootstrap_truncation(rewards[0], costs[0], np.float32(0.5), 2.0, 4.0, "discounted")
+    np.testing.assert_allclose(rewards, [2.0, 1.0])
+    np.testing.assert_allclose(costs, [2.0, 0.0])
+
+
+class TinyLazyPolicy(nn.Module):
+    def __init__(self, continuous: bool = False) -> None:
+        super().__init__()
+        self.body = nn.Linear(3, 4)
+        self.skip_net = nn.Linear(4, 2)
+        self.action_net = nn.Linear(6, 2)
+        self.value_net = nn.Linear(4, 1)
+        self.cost_value_net = nn.Linear(4, 1)
+        self.log_std = nn.Parameter(th.zeros(2)) if continuous else None
+
+
+def test_heads_freeze_the_body_and_the_skip_head_gets_its_own_group():
+    policy = TinyLazyPolicy(continuous=True)
+    groups = lazy_parameter_groups(policy, "heads", skip_lr_scale=5.0)
+    assert not any(p.requires_grad for p in policy.body.parameters())
+    assert all(p.requires_grad for name in ("skip_net", "action_net", "value_net") for p in getattr(policy, name).parameters())
+    assert groups[1]["params"] == list(policy.skip_net.parameters()) and groups[1]["lr_scale"] == 5.0
+    assert groups[0]["lr_scale"] == 1.0
+    assert {id(p) for p in groups[0]["params"]} == {
+        id(p) for p in trainable_parameters(policy, "heads") if all(p is not q for q in policy.skip_net.parameters())
+    }
+    assert any(p is policy.log_std for p in groups[0]["params"])
+    optimizer = th.optim.Adam(groups, lr=1.0)
+    set_learning_rate(optimizer, 2e-3)
+    assert [group["lr"] for group in optimizer.param_groups] == [2e-3, pytest.approx(1e-2)]
+
+
+def test_all_trains_every_parameter():
+    policy = TinyLazyPolicy()
+    lazy_parameter_groups(policy, "heads", 1.0)
+    groups = lazy_parameter_groups(policy, "all", 1.0)
+    assert all(p.requires_grad for p in policy.parameters())
+    assert sum(len(group["params"]) for group in groups) == len(list(policy.parameters()))
+
+
+def test_check_lazy_settings():
+    assert check_lazy_settings("ratio", "myopic", "heads", 2) == ("ratio", "myopic", "heads", 2.0)
+    with pytest.raises(ValueError, match="trainable"):
+        check_lazy_settings("ratio", "myopic", "body", 1.0)
+    with pytest.raises(ValueError, match="skip_lr_scale"):
+        check_lazy_settings("ratio", "myopic", "all", 0.0)
+    with pytest.raises(ValueError, match="cost_horizon='discounted'"):
+        check_lazy_settings("constant", "myopic", "all", 1.0)
+
+
+def test_evaluate_lazy_policy_hands_a_model_with_evaluate_lazy_to_it():
+    class SelfEvaluating:
+        def evaluate_lazy(self, env, n_eval_episodes, deterministic, count_flops):
+            return {"mean_reward": 1.0, "episode_rewards": [1.0], "episode_lengths": [3], "env": env}
+
+    result = evaluate_lazy_policy(SelfEvaluating(), "an env", n_eval_episodes=1)
+    assert result == {"mean_reward": 1.0, "env": "an env"}
+    with pytest.raises(ValueError, match="not supported for SelfEvaluating models"):
+        evaluate_lazy_policy(SelfEvaluating(), "an env", quantize=True)
