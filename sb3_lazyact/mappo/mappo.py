@@ -222,15 +222,15 @@ class LazyMAPPO(LazyAlgorithmMixin):
     :param n_envs: Number of env copies
     :param max_skip: K, the largest skip length
     :param target_skip_ratio: eps, in ``[0, K / (K + 1))``; 0 keeps alpha at 0
+    :param cost_type: ``"ratio"``: cost ``1 - (1 - eps) * n`` per decision; ``"constant"``: 1 per decision
+        (the LazyAct authors' form)
+    :param cost_horizon: ``"myopic"`` (cost advantage ``c_t - C(s_t)``) or ``"discounted"``
     :param alpha_lr: Step size of the multiplier
     :param alpha_update_interval: Gradient steps between two multiplier adjustments
     :param initial_alpha: Starting alpha
     :param alpha_kp: Proportional gain; ``alpha_kp`` or ``alpha_kd`` > 0 makes the multiplier a PID Lagrangian
         (:class:`sb3_lazyact.common.lagrangian.PIDLagrangianCallback`, integral gain ``alpha_lr``)
     :param alpha_kd: Derivative gain of the PID Lagrangian
-    :param cost_type: ``"ratio"``: cost ``1 - (1 - eps) * n`` per decision; ``"constant"``: 1 per decision
-        (the LazyAct authors' form)
-    :param cost_horizon: ``"myopic"`` (cost advantage ``c_t - C(s_t)``) or ``"discounted"``
     :param learning_rate: Adam learning rate
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
     :param n_steps: Primitive steps per env per rollout
@@ -262,13 +262,13 @@ class LazyMAPPO(LazyAlgorithmMixin):
         n_envs: int = 8,
         max_skip: int = 2,
         target_skip_ratio: float = 0.0,
+        cost_type: str = "ratio",
+        cost_horizon: str = "myopic",
         alpha_lr: float = 0.05,
         alpha_update_interval: int = 100,
         initial_alpha: float = 0.0,
         alpha_kp: float = 0.0,
         alpha_kd: float = 0.0,
-        cost_type: str = "ratio",
-        cost_horizon: str = "myopic",
         learning_rate: float = 5e-4,
         skip_lr_scale: float = 1.0,
         n_steps: int = 128,
