@@ -14,6 +14,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from torch import nn
 
+from sb3_lazyact.common.distributions import deterministic_skip_length
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 
 EXPORT_FORMATS = ("onnx", "torchscript")
@@ -141,7 +142,8 @@ class DeterministicLazyActor(nn.Module):
     """
     The deterministic acting path of a LazyAct policy as one plain module: observation preprocessing, the
     features extractor (the actor's one when it is not shared), the actor branch of the MLP extractor, the skip
-    head (``k`` = its mode) and the action head at that k (its mode: per categorical, or the mean for ``Box``,
+    head (``k`` = its mode, or the rounded expected skip length for ``deterministic_skip="mean"``) and the
+    action head at that k (its mode: per categorical, or the mean for ``Box``,
     clipped to the action bounds as ``predict`` does). No SB3 distribution objects are built.
 
     ``forward(obs)`` returns ``(k, action)``: ``k`` int64 of shape ``(batch,)``; ``action`` int64 of shape
@@ -166,6 +168,7 @@ class DeterministicLazyActor(nn.Module):
         self.skip_net = policy.skip_net
         self.action_net = policy.action_net
         self.condition_on_skip = bool(policy.condition_action_on_skip)
+        self.deterministic_skip = getattr(policy, "deterministic_skip", "mode")
         self.register_buffer("skip_values", th.arange(policy.max_skip + 1), persistent=False)
         inner = policy.inner_action_space
         self.is_continuous = isinstance(inner, spaces.Box)
@@ -181,7 +184,11 @@ class DeterministicLazyActor(nn.Module):
         :return: ``(k, action)``
         """
         latent = self.policy_net(self.features_extractor(self.preprocess(obs)))
-        skip = _categorical_mode(self.skip_net(latent))
+        skip_logits = self.skip_net(latent)
+        if self.deterministic_skip == "mean":
+            skip = deterministic_skip_length(skip_logits, "mean")
+        else:
+            skip = _categorical_mode(skip_logits)
         if self.condition_on_skip:
             one_hot = (skip.unsqueeze(1) == self.skip_values).to(latent.dtype)
             params = self.action_net(th.cat([latent, one_hot], dim=1))

@@ -47,6 +47,32 @@ def make_inner_distribution(inner_space: spaces.Space) -> Distribution:
     return DiagGaussianDistribution(int(inner_space.shape[0]))
 
 
+DETERMINISTIC_SKIP_RULES = ("mode", "mean")
+
+
+def deterministic_skip_length(skip_logits: th.Tensor, rule: str = "mode") -> th.Tensor:
+    """
+    The skip length a deterministic policy takes from ``pi_k(. | s)``.
+
+    - ``"mode"``: ``argmax_k pi_k(k | s)`` (SB3's deterministic action);
+    - ``"mean"``: ``floor(E[k] + 1/2)``, the expected skip length rounded to the nearest integer. The constraint
+      binds the expected number of decisions, which a decision's ``E[k]`` sets; the mode ignores the mass of the
+      other skip lengths, so a spread ``pi_k`` whose most likely value is ``k = 0`` deploys a policy that skips
+      nothing although the trained one skips at the target.
+
+    :param skip_logits: Logits of ``pi_k``, shape ``(batch, K + 1)``
+    :param rule: ``"mode"`` or ``"mean"``
+    :return: Skip lengths, int64 of shape ``(batch,)``
+    """
+    if rule == "mode":
+        return th.argmax(skip_logits, dim=1)
+    if rule == "mean":
+        skip_values = th.arange(skip_logits.shape[1], device=skip_logits.device, dtype=skip_logits.dtype)
+        expected = (th.softmax(skip_logits, dim=1) * skip_values).sum(dim=1)
+        return th.floor(expected + 0.5).long()
+    raise ValueError(f"deterministic_skip must be one of {DETERMINISTIC_SKIP_RULES}, got {rule!r}")
+
+
 class SkipActionDistribution:
     """
     ``pi(k, a | s) = pi_k(k | s) * pi_a(a | s, k)``: a categorical skip length over ``{0..K}`` and an SB3
@@ -60,6 +86,7 @@ class SkipActionDistribution:
     :param log_std: Log standard deviation (``Box`` only)
     :param condition_on_skip: Feed ``onehot(k)`` to ``action_net``; if False, ``action_net`` takes the latent
         alone and the action does not depend on k
+    :param deterministic_skip: The deterministic skip length (see :func:`deterministic_skip_length`)
     """
 
     def __init__(
@@ -69,8 +96,10 @@ class SkipActionDistribution:
         action_net: nn.Module,
         log_std: nn.Parameter | None = None,
         condition_on_skip: bool = True,
+        deterministic_skip: str = "mode",
     ) -> None:
         self.max_skip = max_skip
+        self.deterministic_skip = deterministic_skip
         self.condition_on_skip = condition_on_skip
         self.inner_space = inner_space
         self.action_net = action_net
@@ -142,7 +171,10 @@ class SkipActionDistribution:
         :param deterministic: Mode instead of sampling
         :return: Flat actions
         """
-        skips = self.skip_distribution.get_actions(deterministic=deterministic)
+        if deterministic and self.deterministic_skip != "mode":
+            skips = deterministic_skip_length(self.skip_distribution.distribution.logits, self.deterministic_skip)
+        else:
+            skips = self.skip_distribution.get_actions(deterministic=deterministic)
         inner = self.action_distribution(skips).get_actions(deterministic=deterministic)
         return self.join(skips, inner)
 

@@ -16,7 +16,12 @@ from stable_baselines3.common.torch_layers import (
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_lazyact.common.distributions import SkipActionDistribution, make_inner_distribution, split_composite_space
+from sb3_lazyact.common.distributions import (
+    DETERMINISTIC_SKIP_RULES,
+    SkipActionDistribution,
+    make_inner_distribution,
+    split_composite_space,
+)
 
 
 def no_skip_bias(max_skip: int, no_skip_prob: float) -> th.Tensor:
@@ -57,6 +62,9 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         already skips about ``K / 2 / (K / 2 + 1)`` of the states)
     :param condition_action_on_skip: Feed ``onehot(k)`` to the action head (the LazyAct authors' design); False
         makes the action independent of k
+    :param deterministic_skip: The skip length of the deterministic policy (``predict(deterministic=True)``, the
+        deployment runner and the exported actor): ``"mode"`` (argmax of ``pi_k``) or ``"mean"`` (the expected skip
+        length, rounded; see :func:`sb3_lazyact.common.distributions.deterministic_skip_length`)
     :param kwargs: The other arguments of SB3's ``ActorCriticPolicy``
     """
 
@@ -82,7 +90,11 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         detach_skip_features: bool = True,
         initial_no_skip_prob: float | None = None,
         condition_action_on_skip: bool = True,
+        deterministic_skip: str = "mode",
     ) -> None:
+        if deterministic_skip not in DETERMINISTIC_SKIP_RULES:
+            raise ValueError(f"deterministic_skip must be one of {DETERMINISTIC_SKIP_RULES}, got {deterministic_skip!r}")
+        self.deterministic_skip = deterministic_skip
         if use_sde:
             raise ValueError("use_sde=True is not supported by LazyAct policies, got use_sde=True")
         self.max_skip, self.inner_action_space = split_composite_space(action_space)
@@ -120,6 +132,7 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
                 detach_skip_features=self.detach_skip_features,
                 initial_no_skip_prob=self.initial_no_skip_prob,
                 condition_action_on_skip=self.condition_action_on_skip,
+                deterministic_skip=self.deterministic_skip,
             )
         )
         return data
@@ -184,7 +197,12 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
     def _distribution_from_latent(self, latent_pi: th.Tensor) -> SkipActionDistribution:
         skip_input = latent_pi.detach() if self.detach_skip_features else latent_pi
         distribution = SkipActionDistribution(
-            self.max_skip, self.inner_action_space, self.action_net, self.log_std, self.condition_action_on_skip
+            self.max_skip,
+            self.inner_action_space,
+            self.action_net,
+            self.log_std,
+            self.condition_action_on_skip,
+            self.deterministic_skip,
         )
         return distribution.proba_distribution(self.skip_net(skip_input), latent_pi)
 
