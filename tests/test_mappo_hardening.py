@@ -458,3 +458,27 @@ def env_fn_that_must_not_run() -> ParallelEnv:
 def test_bad_constructor_arguments_are_refused_before_any_env_is_built(name, value):
     with pytest.raises(ValueError, match=rf"^{name} must be .*got {value!r}"):
         LazyMAPPO("MlpPolicy", env_fn_that_must_not_run, **{name: value})
+
+
+class NonFiniteEnv(ScriptedEnv):
+    """ScriptedEnv whose observation (or reward) of ``agent_1`` turns NaN / inf at step 3."""
+
+    def __init__(self, what: str) -> None:
+        super().__init__(max_steps=20)
+        self.what = what
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        observations, rewards, terminations, truncations, infos = super().step(actions)
+        if self.t >= 3:
+            if self.what == "observation":
+                observations["agent_1"] = np.full(3, np.nan, dtype=np.float32)
+            else:
+                rewards["agent_1"] = float("inf")
+        return observations, rewards, terminations, truncations, infos
+
+
+@pytest.mark.parametrize("what", ["observation", "reward"])
+def test_non_finite_observations_or_rewards_stop_training_with_a_clear_error(what):
+    model = LazyMAPPO("MlpPolicy", lambda: NonFiniteEnv(what), n_envs=1, max_skip=1, n_steps=10, batch_size=8, seed=0)
+    with pytest.raises(ValueError, match=rf"non-finite {what} \(NaN or inf\) near primitive step"):
+        model.learn(10)

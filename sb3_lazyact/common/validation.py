@@ -165,3 +165,24 @@ def check_ppo_arguments(
     check_positive_float("max_grad_norm", max_grad_norm)
     if target_kl is not None:
         check_positive_float("target_kl", target_kl)
+
+
+def check_finite_step(observations: Any, rewards: Any, num_timesteps: int, wrap_hint: str) -> None:
+    """
+    Refuse non-finite observations or rewards from a training env before they reach the network, where they
+    would surface as torch's "invalid logits" error far from their cause.
+
+    :param observations: The env's observations (an array, or a dict of arrays)
+    :param rewards: The env's rewards
+    :param num_timesteps: Primitive steps so far, for the message
+    :param wrap_hint: How to find the step that produced them (e.g. SB3's ``VecCheckNan``), for the message
+    :raises ValueError: naming what was not finite
+    """
+    arrays = list(observations.values()) if isinstance(observations, dict) else [observations]
+    for name, values in [("observation", array) for array in arrays] + [("reward", rewards)]:
+        values = np.asarray(values)
+        if np.issubdtype(values.dtype, np.floating) and not np.all(np.isfinite(values)):
+            raise ValueError(
+                f"the env returned a non-finite {name} (NaN or inf) near primitive step {num_timesteps}. To find "
+                f"the step and action that produced it, {wrap_hint}"
+            )

@@ -21,7 +21,12 @@ from sb3_lazyact.common.lagrangian import LagrangianCallback, PIDLagrangianCallb
 from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
 from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
-from sb3_lazyact.common.validation import check_int_at_least, check_lazy_settings, check_ppo_arguments
+from sb3_lazyact.common.validation import (
+    check_finite_step,
+    check_int_at_least,
+    check_lazy_settings,
+    check_ppo_arguments,
+)
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
 from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
@@ -655,6 +660,12 @@ class LazyMAPPO(LazyAlgorithmMixin):
         alive = [a for a in self.env.possible_agents if a in self.env.alive[env_idx]]
         actions = {agent: self._pending[env_idx][agent].env_action for agent in alive}
         _, rewards, terminations, truncations, _ = self.env.step(env_idx, actions)
+        check_finite_step(
+            self.env.last_obs[env_idx],
+            np.array(list(rewards.values()), dtype=np.float64),
+            self.num_timesteps,
+            "step a copy of env_fn() by hand with the same actions",
+        )
         self._env_time[env_idx] += 1
         self._episode_lengths[env_idx] += 1
         still_present = set(self.env.envs[env_idx].agents)

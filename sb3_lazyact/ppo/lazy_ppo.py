@@ -39,7 +39,12 @@ from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
 from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
-from sb3_lazyact.common.validation import check_int_at_least, check_lazy_settings, check_ppo_arguments
+from sb3_lazyact.common.validation import (
+    check_finite_step,
+    check_int_at_least,
+    check_lazy_settings,
+    check_ppo_arguments,
+)
 from sb3_lazyact.common.wrappers import (
     LAZYACT_INFO_KEY,
     LazyActWrapper,
@@ -50,6 +55,8 @@ from sb3_lazyact.common.wrappers import (
 from sb3_lazyact.ppo.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
 
 SelfLazyPPO = TypeVar("SelfLazyPPO", bound="LazyPPO")
+
+LAZY_VEC_CHECK_NAN_HINT = "train on stable_baselines3.common.vec_env.VecCheckNan(make_lazy_vec_env(...), raise_exception=True)"
 
 # Arguments a LazyPPO takes over from the PPO it starts from (from_ppo), unless overridden; n_steps and batch_size
 # are converted from primitive steps to decisions
@@ -470,7 +477,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
 
             new_obs, rewards, dones, infos = env.step(clipped_actions)
-            check_finite_step(new_obs, rewards, self.num_timesteps)
+            check_finite_step(new_obs, rewards, self.num_timesteps, LAZY_VEC_CHECK_NAN_HINT)
             primitive_steps = np.array([info[LAZYACT_INFO_KEY]["steps"] for info in infos], dtype=np.int64)
             self.num_timesteps += int(primitive_steps.sum())
             self._num_decisions += env.num_envs
@@ -886,27 +893,6 @@ def _walk_callbacks(callbacks: list[BaseCallback]) -> list[BaseCallback]:
                 children.append(child)
         found.extend(_walk_callbacks(children))
     return found
-
-
-def check_finite_step(observations: Any, rewards: np.ndarray, num_timesteps: int) -> None:
-    """
-    Refuse non-finite observations or rewards from the training env, before they reach the network (where
-    they would surface as torch's "invalid logits" error, far from their cause).
-
-    :param observations: The VecEnv's observations (array or dict of arrays)
-    :param rewards: The VecEnv's rewards
-    :param num_timesteps: Primitive steps so far, for the message
-    :raises ValueError: naming what was not finite and pointing at SB3's ``VecCheckNan``
-    """
-    arrays = observations.values() if isinstance(observations, dict) else [observations]
-    for name, values in [("observation", array) for array in arrays] + [("reward", rewards)]:
-        values = np.asarray(values)
-        if np.issubdtype(values.dtype, np.floating) and not np.all(np.isfinite(values)):
-            raise ValueError(
-                f"the env returned a non-finite {name} (NaN or inf) near primitive step {num_timesteps}. To find "
-                "the step and action that produced it, train on stable_baselines3.common.vec_env.VecCheckNan("
-                "make_lazy_vec_env(...), raise_exception=True)"
-            )
 
 
 def _carry_observation_statistics(ppo_normalizer: VecNormalize, env: VecEnv) -> VecNormalize:
