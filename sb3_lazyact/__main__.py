@@ -15,25 +15,26 @@ from typing import Any
 import torch as th
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an int >= 1, got {text!r}")
-    return value
+def _int_at_least(minimum: int) -> Any:
+    """
+    :param minimum: Smallest allowed value (seeds: 0, as gymnasium and numpy refuse negative ones; counts: 1)
+    :return: An argparse ``type`` that refuses, before any work, what is not an int >= ``minimum``
+    """
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an int >= {minimum}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _non_negative_int(text: str) -> int:
-    # seeds: gymnasium and numpy refuse negative ones, so refuse them before any work
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an int >= 0, got {text!r}")
-    return value
+_positive_int = _int_at_least(1)
+_non_negative_int = _int_at_least(0)
 
 
 def _finite_float(text: str) -> float:
