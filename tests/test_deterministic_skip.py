@@ -17,7 +17,7 @@ def test_rules_on_hand_computed_distributions():
     np.testing.assert_array_equal(deterministic_skip_length(logits, "mode"), [0, 0, 1, 0])
     # E[k] = 1.0, 0.7, 1.0, 0.15 -> rounded 1, 1, 1, 0
     np.testing.assert_array_equal(deterministic_skip_length(logits, "mean"), [1, 1, 1, 0])
-    with pytest.raises(ValueError, match=r"deterministic_skip must be one of \('mode', 'mean'\), got 'median'"):
+    with pytest.raises(ValueError, match=r"deterministic_skip must be one of \('mode', 'mean', 'sample'\), got 'median'"):
         deterministic_skip_length(logits, "median")
 
 
@@ -75,5 +75,38 @@ def test_runner_paths_agree_and_the_rule_survives_save_and_load(tmp_path):
 
 
 def test_an_unknown_rule_is_refused():
-    with pytest.raises(ValueError, match=r"deterministic_skip must be one of \('mode', 'mean'\), got 'median'"):
+    with pytest.raises(ValueError, match=r"deterministic_skip must be one of \('mode', 'mean', 'sample'\), got 'median'"):
         LazyPPO("MlpPolicy", "CartPole-v1", policy_kwargs=dict(deterministic_skip="median"))
+
+
+def test_sample_rule_draws_from_pi_k_and_takes_the_actions_mode():
+    probs = th.tensor([[0.2, 0.5, 0.3]]).repeat(20_000, 1)
+    th.manual_seed(0)
+    drawn = deterministic_skip_length(th.log(probs), "sample")
+    frequencies = np.bincount(drawn.numpy(), minlength=3) / len(drawn)
+    np.testing.assert_allclose(frequencies, [0.2, 0.5, 0.3], atol=0.015)
+    model = _spread_model()
+    model.policy.deterministic_skip = "sample"
+    obs = sample_obs(model.observation_space, n=512)
+    th.manual_seed(1)
+    actions, _ = model.predict(obs, deterministic=True)
+    obs_tensor = model.policy.obs_to_tensor(obs)[0]
+    with th.no_grad():
+        distribution = model.policy.get_distribution(obs_tensor)
+        mode_given_skip = distribution.action_distribution(th.as_tensor(actions[:, 0])).mode()
+    # the skip length is drawn (not the mode everywhere), the action is the mode at that skip length
+    assert len(np.unique(actions[:, 0])) > 1
+    np.testing.assert_array_equal(actions[:, 1], mode_given_skip.numpy())
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_exported_actor_samples_with_the_sample_rule(fmt, tmp_path):
+    model = _spread_model()
+    model.policy.deterministic_skip = "sample"
+    obs = np.repeat(sample_obs(model.observation_space, n=1), 4000, axis=0)
+    skips, _ = run_exported(export_lazy_actor(model, tmp_path / f"actor.{fmt}", format=fmt), fmt, obs)
+    with th.no_grad():
+        logits = model.policy.get_distribution(model.policy.obs_to_tensor(obs[:1])[0]).skip_distribution.distribution.logits
+    expected = th.softmax(logits, dim=1)[0].numpy()
+    frequencies = np.bincount(np.asarray(skips).astype(int), minlength=len(expected)) / len(skips)
+    np.testing.assert_allclose(frequencies, expected, atol=0.03)

@@ -142,7 +142,8 @@ class DeterministicLazyActor(nn.Module):
     """
     The deterministic acting path of a LazyAct policy as one plain module: observation preprocessing, the
     features extractor (the actor's one when it is not shared), the actor branch of the MLP extractor, the skip
-    head (``k`` = its mode, or the rounded expected skip length for ``deterministic_skip="mean"``) and the
+    head (``k`` = its mode, the rounded expected skip length for ``deterministic_skip="mean"``, a draw from
+    ``pi_k`` for ``"sample"``) and the
     action head at that k (its mode: per categorical, or the mean for ``Box``,
     clipped to the action bounds as ``predict`` does). No SB3 distribution objects are built.
 
@@ -185,8 +186,8 @@ class DeterministicLazyActor(nn.Module):
         """
         latent = self.policy_net(self.features_extractor(self.preprocess(obs)))
         skip_logits = self.skip_net(latent)
-        if self.deterministic_skip == "mean":
-            skip = deterministic_skip_length(skip_logits, "mean")
+        if self.deterministic_skip != "mode":
+            skip = deterministic_skip_length(skip_logits, self.deterministic_skip)
         else:
             skip = _categorical_mode(skip_logits)
         if self.condition_on_skip:

@@ -47,21 +47,24 @@ def make_inner_distribution(inner_space: spaces.Space) -> Distribution:
     return DiagGaussianDistribution(int(inner_space.shape[0]))
 
 
-DETERMINISTIC_SKIP_RULES = ("mode", "mean")
+DETERMINISTIC_SKIP_RULES = ("mode", "mean", "sample")
 
 
 def deterministic_skip_length(skip_logits: th.Tensor, rule: str = "mode") -> th.Tensor:
     """
-    The skip length a deterministic policy takes from ``pi_k(. | s)``.
+    The skip length a deployed policy (``deterministic=True``) takes from ``pi_k(. | s)``; its action is then the
+    mode of ``pi_a(. | s, k)`` in every rule.
 
     - ``"mode"``: ``argmax_k pi_k(k | s)`` (SB3's deterministic action);
-    - ``"mean"``: ``floor(E[k] + 1/2)``, the expected skip length rounded to the nearest integer. The constraint
-      binds the expected number of decisions, which a decision's ``E[k]`` sets; the mode ignores the mass of the
-      other skip lengths, so a spread ``pi_k`` whose most likely value is ``k = 0`` deploys a policy that skips
-      nothing although the trained one skips at the target.
+    - ``"mean"``: ``floor(E[k] + 1/2)``, the expected skip length rounded to the nearest integer;
+    - ``"sample"``: k drawn from ``pi_k(. | s)`` (by the Gumbel-max trick, so that an exported actor samples with
+      the same operators). The constraint binds the skip ratio of the *sampled* skip lengths, so this is the rule
+      whose deployed skip ratio is the trained one in expectation; the mode and the mean deploy a different skip
+      ratio whenever ``pi_k`` is spread (the mode of a ``pi_k`` that puts 0.4 on ``k = 0`` and spreads the rest
+      skips nothing, its samples skip more than half of the states).
 
     :param skip_logits: Logits of ``pi_k``, shape ``(batch, K + 1)``
-    :param rule: ``"mode"`` or ``"mean"``
+    :param rule: ``"mode"``, ``"mean"`` or ``"sample"``
     :return: Skip lengths, int64 of shape ``(batch,)``
     """
     if rule == "mode":
@@ -70,6 +73,9 @@ def deterministic_skip_length(skip_logits: th.Tensor, rule: str = "mode") -> th.
         skip_values = th.arange(skip_logits.shape[1], device=skip_logits.device, dtype=skip_logits.dtype)
         expected = (th.softmax(skip_logits, dim=1) * skip_values).sum(dim=1)
         return th.floor(expected + 0.5).long()
+    if rule == "sample":
+        uniform = th.rand_like(skip_logits).clamp(min=1e-20, max=1.0 - 1e-7)
+        return th.argmax(skip_logits - th.log(-th.log(uniform)), dim=1)
     raise ValueError(f"deterministic_skip must be one of {DETERMINISTIC_SKIP_RULES}, got {rule!r}")
 
 

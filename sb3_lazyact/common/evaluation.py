@@ -1,5 +1,6 @@
 """Deployment of a lazy policy: an action-queue runner and inference / FLOPs / time accounting."""
 
+import copy
 import time
 from collections.abc import Callable
 from typing import Any
@@ -12,7 +13,14 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor, VecTransposeImage, is_vecenv_wrapped
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    VecEnv,
+    VecMonitor,
+    VecNormalize,
+    VecTransposeImage,
+    is_vecenv_wrapped,
+)
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -303,6 +311,35 @@ def _as_raw_vec_env(env: gym.Env | VecEnv | str) -> VecEnv:
     return env
 
 
+def normalize_like_model(model: Any, env: VecEnv) -> VecEnv:
+    """
+    Give a raw env the observation normalisation the model was trained with: a model whose training env is a
+    ``VecNormalize`` that normalises observations (rl-zoo's ``normalize: true``, kept by ``LazyPPO.from_ppo``) acts on
+    normalised observations, so a raw evaluation env is wrapped in a frozen ``VecNormalize`` (``training=False``,
+    rewards left raw) with a copy of the model's current observation statistics. An env that already has a
+    ``VecNormalize`` is left as it is.
+
+    :param model: The model (an algorithm with ``get_vec_normalize_env``; a bare policy is left alone)
+    :param env: The raw VecEnv
+    :return: ``env``, wrapped where the model normalises observations
+    """
+    get_normalizer = getattr(model, "get_vec_normalize_env", None)
+    normalizer = get_normalizer() if callable(get_normalizer) else None
+    if normalizer is None or not normalizer.norm_obs or is_vecenv_wrapped(env, VecNormalize):
+        return env
+    frozen = VecNormalize(
+        env,
+        training=False,
+        norm_obs=True,
+        norm_reward=False,
+        clip_obs=normalizer.clip_obs,
+        epsilon=normalizer.epsilon,
+        norm_obs_keys=normalizer.norm_obs_keys,
+    )
+    frozen.obs_rms = copy.deepcopy(normalizer.obs_rms)
+    return frozen
+
+
 def _is_wrapped(env: gym.Env, wrapper: type[gym.Wrapper]) -> bool:
     while isinstance(env, gym.Wrapper):
         if isinstance(env, wrapper):
@@ -424,7 +461,7 @@ def evaluate_lazy_policy(
         if acting_policy is not None:
             raise ValueError("quantize=True builds its own acting_policy: pass one or the other, got both")
         acting_policy = quantize_acting_policy(policy)
-    vec_env = transpose_image_env(policy, _as_raw_vec_env(env))  # type: ignore[arg-type]
+    vec_env = normalize_like_model(model, transpose_image_env(policy, _as_raw_vec_env(env)))  # type: ignore[arg-type]
     check_env_matches_model(policy, vec_env)
     is_monitored = is_vecenv_wrapped(vec_env, VecMonitor) or vec_env.env_is_wrapped(Monitor)[0]
 

@@ -40,6 +40,67 @@ def no_skip_bias(max_skip: int, no_skip_prob: float) -> th.Tensor:
     return bias
 
 
+def skip_ratio_bias(max_skip: int, skip_ratio: float) -> th.Tensor:
+    """
+    Bias of the skip head such that (with zero weights) ``pi_k`` is the maximum-entropy distribution over
+    ``{0..K}`` whose skip ratio ``E[k] / (E[k] + 1)`` is ``skip_ratio``: ``pi_k(k) ~ exp(lam * k)``, lam found by
+    bisection (``E[k]`` increases with lam). A policy that starts there meets the target from its first rollout, and
+    every skip length is sampled often enough for the Lagrangian advantage to reach it.
+
+    :param max_skip: Largest skip length K (>= 1)
+    :param skip_ratio: Skip ratio of the initial distribution, in ``(0, K / (K + 1))``
+    :return: Bias vector of length ``K + 1``
+    """
+    ceiling = max_skip / (max_skip + 1)
+    if max_skip < 1 or not 0.0 < skip_ratio < ceiling:
+        raise ValueError(
+            f"initial_skip_ratio must be in (0, max_skip / (max_skip + 1)) = (0, {ceiling:.4g}) for max_skip={max_skip}, "
+            f"got {skip_ratio!r}"
+        )
+    target_mean = skip_ratio / (1.0 - skip_ratio)
+    skip_values = np.arange(max_skip + 1, dtype=np.float64)
+
+    def mean_skip(rate: float) -> float:
+        weights = np.exp(rate * skip_values - np.max(rate * skip_values))
+        return float((weights * skip_values).sum() / weights.sum())
+
+    low, high = -50.0, 50.0
+    for _ in range(200):
+        middle = 0.5 * (low + high)
+        if mean_skip(middle) < target_mean:
+            low = middle
+        else:
+            high = middle
+    return th.as_tensor(0.5 * (low + high) * skip_values, dtype=th.float32)
+
+
+# P(k = 0) of the skip head at the start when no skipping is asked for (target 0)
+UNCONSTRAINED_NO_SKIP_PROB = 0.99
+
+
+def default_skip_initialisation(policy_kwargs: dict[str, Any] | None, target_skip_ratio: float) -> dict[str, Any]:
+    """
+    The skip head's default starting point, unless ``policy_kwargs`` sets ``initial_no_skip_prob`` or
+    ``initial_skip_ratio``: at the target (``initial_skip_ratio = target_skip_ratio``, the maximum-entropy ``pi_k``
+    with that skip ratio) when the target is above 0, so that the constraint holds from the first rollout and the
+    multiplier only has to keep it there; ``P(k = 0) = 0.99`` at target 0, so that a policy asked for no skipping
+    starts as a plain policy and skips only where its reward says so.
+
+    :param policy_kwargs: The user's policy arguments (not modified)
+    :param target_skip_ratio: eps
+    :return: The policy arguments with the default added
+    """
+    policy_kwargs = dict(policy_kwargs or {})
+    if policy_kwargs.get("initial_no_skip_prob") is None and policy_kwargs.get("initial_skip_ratio") is None:
+        policy_kwargs.pop("initial_no_skip_prob", None)
+        policy_kwargs.pop("initial_skip_ratio", None)
+        if target_skip_ratio > 0.0:
+            policy_kwargs["initial_skip_ratio"] = float(target_skip_ratio)
+        else:
+            policy_kwargs["initial_no_skip_prob"] = UNCONSTRAINED_NO_SKIP_PROB
+    return policy_kwargs
+
+
 class LazyActorCriticPolicy(ActorCriticPolicy):
     """
     LazyAct policy: SB3's features extractor and MLP extractor, then
@@ -60,11 +121,15 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
     :param initial_no_skip_prob: If set, initialise the skip head to choose ``k = 0`` with this probability
         (zero weights, biased logits); None keeps SB3's orthogonal init (nearly uniform over k, which
         already skips about ``K / 2 / (K / 2 + 1)`` of the states)
+    :param initial_skip_ratio: If set (and ``initial_no_skip_prob`` is not), initialise the skip head to the
+        maximum-entropy ``pi_k`` whose skip ratio is this value (zero weights, see :func:`skip_ratio_bias`);
+        LazyPPO sets it to ``target_skip_ratio`` by default
     :param condition_action_on_skip: Feed ``onehot(k)`` to the action head (the LazyAct authors' design); False
         makes the action independent of k
     :param deterministic_skip: The skip length of the deterministic policy (``predict(deterministic=True)``, the
-        deployment runner and the exported actor): ``"mode"`` (argmax of ``pi_k``) or ``"mean"`` (the expected skip
-        length, rounded; see :func:`sb3_lazyact.common.distributions.deterministic_skip_length`)
+        deployment runner and the exported actor): ``"mode"`` (argmax of ``pi_k``), ``"sample"`` (drawn from
+        ``pi_k``) or ``"mean"`` (the expected skip length, rounded); the action is the mode given that k (see
+        :func:`sb3_lazyact.common.distributions.deterministic_skip_length`)
     :param kwargs: The other arguments of SB3's ``ActorCriticPolicy``
     """
 
@@ -89,6 +154,7 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         detach_skip_features: bool = True,
         initial_no_skip_prob: float | None = None,
+        initial_skip_ratio: float | None = None,
         condition_action_on_skip: bool = True,
         deterministic_skip: str = "mode",
     ) -> None:
@@ -101,8 +167,16 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         self.detach_skip_features = detach_skip_features
         self.initial_no_skip_prob = initial_no_skip_prob
         self.condition_action_on_skip = condition_action_on_skip
+        self.initial_skip_ratio = initial_skip_ratio
+        if initial_no_skip_prob is not None and initial_skip_ratio is not None:
+            raise ValueError(
+                f"set initial_no_skip_prob or initial_skip_ratio, not both: got initial_no_skip_prob={initial_no_skip_prob!r} "
+                f"and initial_skip_ratio={initial_skip_ratio!r}"
+            )
         if initial_no_skip_prob is not None:
             no_skip_bias(self.max_skip, initial_no_skip_prob)  # validates early
+        if initial_skip_ratio is not None:
+            skip_ratio_bias(self.max_skip, initial_skip_ratio)
         super().__init__(
             observation_space,
             action_space,
@@ -131,6 +205,7 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
                 normalize_images=self.normalize_images,
                 detach_skip_features=self.detach_skip_features,
                 initial_no_skip_prob=self.initial_no_skip_prob,
+                initial_skip_ratio=self.initial_skip_ratio,
                 condition_action_on_skip=self.condition_action_on_skip,
                 deterministic_skip=self.deterministic_skip,
             )
@@ -175,10 +250,15 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
                 module_gains[self.vf_features_extractor] = np.sqrt(2)
             for module, gain in module_gains.items():
                 module.apply(partial(self.init_weights, gain=gain))
+        initial_bias = None
         if self.initial_no_skip_prob is not None:
+            initial_bias = no_skip_bias(self.max_skip, self.initial_no_skip_prob)
+        elif self.initial_skip_ratio is not None:
+            initial_bias = skip_ratio_bias(self.max_skip, self.initial_skip_ratio)
+        if initial_bias is not None:
             with th.no_grad():
                 self.skip_net.weight.zero_()
-                self.skip_net.bias.copy_(no_skip_bias(self.max_skip, self.initial_no_skip_prob))
+                self.skip_net.bias.copy_(initial_bias)
 
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 

@@ -36,7 +36,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack,
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
 from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, make_lagrangian_callback
 from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
-from sb3_lazyact.common.policies import LazyActorCriticPolicy
+from sb3_lazyact.common.policies import LazyActorCriticPolicy, default_skip_initialisation
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
 from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
 from sb3_lazyact.common.validation import (
@@ -251,6 +251,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
         if env is not None and _init_setup_model:
             env = self.make_lazy_env(env, self.max_skip, gamma)
+        if isinstance(policy, str) or (isinstance(policy, type) and issubclass(policy, LazyActorCriticPolicy)):
+            policy_kwargs = default_skip_initialisation(policy_kwargs, lagrangian_callback.target_skip_ratio)
 
         super().__init__(
             policy,
@@ -747,7 +749,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         max_skip: int = 9,
         target_skip_ratio: float = 0.0,
         trainable: str = "heads",
-        initial_no_skip_prob: float = 0.99,
+        initial_no_skip_prob: float | None = None,
+        initial_skip_ratio: float | None = None,
         device: th.device | str = "auto",
         **kwargs: Any,
     ) -> SelfLazyPPO:
@@ -756,8 +759,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
         The features extractor(s), the MLP extractor, the reward value head and the action head are copied
         (the action head gets zero weights on the ``onehot(k)`` inputs), so the lazy policy starts acting as
-        the PPO did. The skip head starts with zero weights and a bias that picks ``k = 0`` with probability
-        ``initial_no_skip_prob``, so it skips almost nothing at first; the cost head starts at zero.
+        the PPO did. The skip head starts with zero weights and a bias: by default the maximum-entropy ``pi_k`` whose
+        skip ratio is ``target_skip_ratio`` (``P(k = 0) = 0.99`` at target 0; see
+        :func:`sb3_lazyact.common.policies.default_skip_initialisation`), so the constraint holds from the start and
+        fine-tuning learns at which states skipping costs reward; the cost head starts at zero.
 
         ``trainable="heads"`` then trains only ``skip_net``, ``action_net`` (and ``log_std``), ``value_net``
         and ``cost_value_net``; ``"all"`` trains everything.
@@ -781,7 +786,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         :param max_skip: K
         :param target_skip_ratio: eps
         :param trainable: ``"heads"`` or ``"all"``
-        :param initial_no_skip_prob: Initial ``P(k = 0)`` of the skip head
+        :param initial_no_skip_prob: Start the skip head at ``P(k = 0) = initial_no_skip_prob`` (the rest uniform)
+            instead of the default
+        :param initial_skip_ratio: Start the skip head at the maximum-entropy ``pi_k`` with this skip ratio instead
+            of the default (``target_skip_ratio``)
         :param device: Device
         :return: The LazyPPO model
         """
@@ -821,7 +829,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         inherited.update(kwargs)
         policy_kwargs = dict(ppo_model.policy_kwargs)
         policy_kwargs.update(inherited.pop("policy_kwargs", None) or {})
-        policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
+        if initial_no_skip_prob is not None:
+            policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
+        if initial_skip_ratio is not None:
+            policy_kwargs["initial_skip_ratio"] = initial_skip_ratio
         policy_kwargs.setdefault("ortho_init", ppo_policy.ortho_init)
         ppo_normalizer = ppo_model.get_vec_normalize_env()
         if ppo_normalizer is not None and ppo_normalizer.norm_obs:

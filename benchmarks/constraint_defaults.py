@@ -1,0 +1,178 @@
+"""
+Does the constraint hold with the defaults? ``LazyPPO.from_ppo(ppo, env, max_skip=9, target_skip_ratio=eps)`` then
+``learn(budget)``, nothing else set, fine-tuned from the shipped rl-zoo PPO baselines (``benchmarks.baselines``), on
+the task's rl-zoo ``n_envs``; per (task, eps, seed): the deployed skip ratio and normalised score of each
+deterministic skip rule, the sampled policy's, and the multiplier's trajectory.
+
+    python -m benchmarks.constraint_defaults --tasks CartPole-v1 Acrobot-v1 --targets 0.5 0.8 --seeds 0 1 2
+
+``--variant`` fine-tunes with a named set of overrides from ``VARIANTS`` instead of the defaults (exploration of
+candidate defaults; the name goes into the result file). The pass band of issue 13: deployed skip ratio in
+``[eps - 0.03, eps + 0.10]``; normalised score ``(S - S_random) / (S_PPO - S_random)`` with S_PPO the baseline's
+score on the same evaluation episodes.
+"""
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+
+from benchmarks.baselines import load_baseline, zoo_hyperparameters
+from benchmarks.common import write_results
+from sb3_lazyact import LazyPPO, evaluate_lazy_policy, make_lazy_vec_env
+from sb3_lazyact.common.wrappers import LAZYACT_INFO_KEY
+
+MAX_SKIP = 9
+BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 150_000, "LunarLander-v3": 200_000}
+EVAL_EPISODES = 10
+BAND_BELOW, BAND_ABOVE = 0.03, 0.10
+SKIP_RULES = ("mode", "mean")
+# Candidate defaults under measurement (overrides of from_ppo's arguments)
+VARIANTS: dict[str, dict[str, Any]] = {
+    "defaults": {},
+}
+
+
+class ConstraintTrace(BaseCallback):
+    """Per rollout: primitive steps so far, the rollout's skip ratio and alpha."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.points: list[tuple[int, float, float]] = []
+        self._decisions = 0
+        self._steps = 0
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", []):
+            if LAZYACT_INFO_KEY in info:
+                self._decisions += 1
+                self._steps += int(info[LAZYACT_INFO_KEY]["steps"])
+        return True
+
+    def _on_rollout_end(self) -> None:
+        ratio = 1.0 - self._decisions / self._steps if self._steps else 0.0
+        self.points.append((int(self.model.num_timesteps), ratio, float(self.model.alpha)))
+        self._decisions = self._steps = 0
+
+
+def eval_env(task: str, seed: int) -> Any:
+    return make_vec_env(task, n_envs=1, seed=10_000 + seed)
+
+
+def normalised(score: float, ppo_score: float, random_score: float) -> float:
+    return (score - random_score) / (ppo_score - random_score)
+
+
+def run_cell(task: str, eps: float, seed: int, variant: str, budget: int) -> dict[str, Any]:
+    """Fine-tune one (task, eps, seed) and evaluate it."""
+    th.set_num_threads(1)
+    hyperparameters = zoo_hyperparameters(task)
+    ppo, record = load_baseline(task, seed=0)
+    env = make_lazy_vec_env(
+        task, n_envs=int(hyperparameters.get("n_envs", 1)), max_skip=MAX_SKIP, gamma=float(ppo.gamma), seed=seed
+    )
+    model = LazyPPO.from_ppo(ppo, env, max_skip=MAX_SKIP, target_skip_ratio=eps, seed=seed, **VARIANTS[variant])
+    trace = ConstraintTrace()
+    start = time.perf_counter()
+    model.learn(budget, callback=trace)
+    seconds = time.perf_counter() - start
+    ppo_eval = evaluate_lazy_policy(ppo, eval_env(task, seed), n_eval_episodes=EVAL_EPISODES, count_flops=False)
+    random_score = float(record["random_score"])
+    cell: dict[str, Any] = {
+        "task": task,
+        "eps": eps,
+        "seed": seed,
+        "variant": variant,
+        "budget": budget,
+        "train_seconds": seconds,
+        "ppo_score": ppo_eval["mean_reward"],
+        "random_score": random_score,
+        "alpha": float(model.alpha),
+        "trace": trace.points,
+        "deployed": {},
+    }
+    original_rule = model.policy.deterministic_skip
+    for rule in SKIP_RULES:
+        model.policy.deterministic_skip = rule
+        result = evaluate_lazy_policy(model, eval_env(task, seed), n_eval_episodes=EVAL_EPISODES, count_flops=False)
+        cell["deployed"][rule] = _summary(result, ppo_eval["mean_reward"], random_score, eps)
+    model.policy.deterministic_skip = original_rule
+    sampled = evaluate_lazy_policy(
+        model, eval_env(task, seed), n_eval_episodes=EVAL_EPISODES, deterministic=False, count_flops=False
+    )
+    cell["sampled"] = _summary(sampled, ppo_eval["mean_reward"], random_score, eps)
+    cell["default_rule"] = original_rule
+    return cell
+
+
+def _summary(result: dict[str, Any], ppo_score: float, random_score: float, eps: float) -> dict[str, Any]:
+    ratio = float(result["skip_ratio"])
+    return {
+        "score": float(result["mean_reward"]),
+        "skip_ratio": ratio,
+        "normalised": normalised(float(result["mean_reward"]), ppo_score, random_score),
+        "in_band": bool(eps - BAND_BELOW <= ratio <= eps + BAND_ABOVE),
+    }
+
+
+def markdown(cells: list[dict[str, Any]], variant: str) -> str:
+    lines = [
+        f"# Constraint with `{variant}`: deployed skip ratio and normalised score",
+        "",
+        f"`LazyPPO.from_ppo(ppo, env, max_skip={MAX_SKIP}, target_skip_ratio=eps, **{VARIANTS[variant]})`, fine-tuned "
+        "from the shipped PPO baseline (seed 0 checkpoint) on the task's rl-zoo n_envs; evaluation on "
+        f"{EVAL_EPISODES} seeded episodes. Band: [eps - {BAND_BELOW}, eps + {BAND_ABOVE}]. The default rule is the "
+        "policy's `deterministic_skip`.",
+        "",
+        "| task | eps | seed | alpha | " + " | ".join(f"{rule}: SR / norm" for rule in SKIP_RULES) + " | sampled: SR / norm |",
+        "|---|---|---|---|" + "---|" * (len(SKIP_RULES) + 1),
+    ]
+    for cell in cells:
+        parts = []
+        for summary in [cell["deployed"][rule] for rule in SKIP_RULES] + [cell["sampled"]]:
+            mark = "" if summary["in_band"] else " ✗"
+            parts.append(f"{summary['skip_ratio']:.3f}{mark} / {summary['normalised']:.2f}")
+        lines.append(f"| {cell['task']} | {cell['eps']} | {cell['seed']} | {cell['alpha']:.2f} | " + " | ".join(parts) + " |")
+    lines += ["", "Summary (default rule):", ""]
+    for task in sorted({cell["task"] for cell in cells}):
+        for eps in sorted({cell["eps"] for cell in cells if cell["task"] == task}):
+            group = [cell for cell in cells if cell["task"] == task and cell["eps"] == eps]
+            deployed = [cell["deployed"][cell["default_rule"]] for cell in group]
+            lines.append(
+                f"- {task} eps {eps}: {sum(d['in_band'] for d in deployed)}/{len(group)} seeds in band, skip ratio "
+                f"{np.mean([d['skip_ratio'] for d in deployed]):.3f}, normalised score "
+                f"{np.mean([d['normalised'] for d in deployed]):.2f} (min {min(d['normalised'] for d in deployed):.2f})"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["CartPole-v1", "Acrobot-v1"])
+    parser.add_argument("--targets", nargs="+", type=float, default=[0.5, 0.8])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--variant", default="defaults", choices=sorted(VARIANTS))
+    parser.add_argument("--budget-scale", type=float, default=1.0)
+    parser.add_argument("--name", default=None, help="result file stem (default constraint_<variant>)")
+    args = parser.parse_args()
+    cells = []
+    for task in args.tasks:
+        for eps in args.targets:
+            for seed in args.seeds:
+                cell = run_cell(task, eps, seed, args.variant, int(BUDGETS[task] * args.budget_scale))
+                default = cell["deployed"][cell["default_rule"]]
+                print(
+                    f"{task} eps {eps} seed {seed}: deployed {default['skip_ratio']:.3f} / {default['normalised']:.2f}, "
+                    f"sampled {cell['sampled']['skip_ratio']:.3f}, alpha {cell['alpha']:.2f} ({cell['train_seconds']:.0f} s)",
+                    flush=True,
+                )
+                cells.append(cell)
+    write_results(args.name or f"constraint_{args.variant}", markdown(cells, args.variant), {"cells": cells})
+
+
+if __name__ == "__main__":
+    main()
