@@ -30,10 +30,14 @@ MAX_SKIP = 9
 BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 150_000, "LunarLander-v3": 200_000}
 EVAL_EPISODES = 10
 BAND_BELOW, BAND_ABOVE = 0.03, 0.10
-SKIP_RULES = ("mode", "mean")
+SKIP_RULES = ("mode", "mean", "sample")
 # Candidate defaults under measurement (overrides of from_ppo's arguments)
 VARIANTS: dict[str, dict[str, Any]] = {
     "defaults": {},
+    # the skip head's start before it moved to the target
+    "no_skip_start": dict(initial_no_skip_prob=0.99),
+    "standardized": dict(standardize_lagrangian_terms=True),
+    "standardized_per_rollout": dict(standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=0.5),
 }
 
 

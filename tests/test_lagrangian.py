@@ -101,3 +101,15 @@ def test_pid_lagrangian():
         assert integral_only.update_alpha(measured) == pytest.approx(plain.update_alpha(measured))
     with pytest.raises(ValueError, match="kp must be a finite float >= 0"):
         PIDLagrangianCallback(0.5, kp=-1.0)
+
+
+@pytest.mark.parametrize("pid", [False, True])
+def test_lazy_ppo_passes_alpha_per_rollout_to_its_multiplier(pid):
+    from sb3_lazyact import LazyPPO
+    from sb3_lazyact.common.lagrangian import PIDLagrangianCallback
+
+    gains = dict(alpha_kp=1.0) if pid else {}
+    model = LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, alpha_per_rollout=True, **gains)
+    assert model.lagrangian_callback.per_rollout is True
+    assert isinstance(model.lagrangian_callback, PIDLagrangianCallback) == pid
+    assert LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, **gains).lagrangian_callback.per_rollout is False

@@ -266,6 +266,7 @@ def make_lagrangian_callback(
     initial_alpha: float = 0.0,
     alpha_kp: float = 0.0,
     alpha_kd: float = 0.0,
+    per_rollout: bool = False,
 ) -> LagrangianCallback:
     """
     Build the multiplier an algorithm uses from its constructor arguments: a :class:`PIDLagrangianCallback`
@@ -278,6 +279,8 @@ def make_lagrangian_callback(
     :param initial_alpha: Starting value of alpha
     :param alpha_kp: Proportional gain of the PID variant
     :param alpha_kd: Derivative gain of the PID variant
+    :param per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout (see
+        :class:`LagrangianCallback`)
     :return: The callback
     """
     target_skip_ratio = check_target_skip_ratio(target_skip_ratio, max_skip)
@@ -291,10 +294,12 @@ def make_lagrangian_callback(
             kd=alpha_kd,
             update_interval=update_interval,
             initial_alpha=initial_alpha,
+            per_rollout=per_rollout,
         )
     return LagrangianCallback(
         target_skip_ratio=target_skip_ratio,
         alpha_lr=alpha_lr,
         update_interval=update_interval,
         initial_alpha=initial_alpha,
+        per_rollout=per_rollout,
     )

@@ -125,6 +125,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param alpha_kp: Proportional gain; with ``alpha_kp`` or ``alpha_kd`` > 0 the multiplier is a PID Lagrangian
         (:class:`sb3_lazyact.common.lagrangian.PIDLagrangianCallback`) whose integral gain is ``alpha_lr``
     :param alpha_kd: Derivative gain of the PID Lagrangian
+    :param alpha_per_rollout: Scale each adjustment by ``alpha_update_interval / G`` (G the gradient steps of a
+        rollout), so that alpha moves ``alpha_lr * (eps - SR)`` per rollout whatever the batch settings (see
+        :class:`sb3_lazyact.LagrangianCallback`)
     :param cost_type: ``"ratio"``: cost per decision ``1 - (1 - eps) * n`` (zero on average exactly at the
         target, neutral to episode length); ``"constant"``: 1 per decision (the authors' form)
     :param cost_horizon: ``"discounted"``: the cost critic sums future decision costs with ``gamma^n``, like the
@@ -168,6 +171,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         initial_alpha: float = 0.0,
         alpha_kp: float = 0.0,
         alpha_kd: float = 0.0,
+        alpha_per_rollout: bool = False,
         cost_type: str = "ratio",
         cost_horizon: str = "myopic",
         lagrangian_callback: LagrangianCallback | None = None,
@@ -230,6 +234,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 initial_alpha=initial_alpha,
                 alpha_kp=alpha_kp,
                 alpha_kd=alpha_kd,
+                per_rollout=alpha_per_rollout,
             )
         elif not isinstance(lagrangian_callback, LagrangianCallback):
             raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
