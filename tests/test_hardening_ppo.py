@@ -135,7 +135,8 @@ def test_env_none_says_what_env_is():
 def test_batch_size_one_without_advantage_normalisation_is_accepted_as_in_ppo():
     model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=2, n_steps=4, batch_size=1, n_epochs=1, normalize_advantage=False)
     model.learn(8)
-    assert model._n_gradient_steps == 4
+    # one gradient step per decision: 4 per rollout of 4 decisions, one epoch
+    assert model._n_updates >= 1 and model._n_gradient_steps == 4 * model._n_updates
 
 
 # ---------------------------------------------------------------- damaged and foreign files

@@ -58,7 +58,17 @@ def test_reward_alone_teaches_the_skip_head_when_skipping_costs_return():
     from .envs import TargetEnv
 
     env = make_lazy_vec_env(TargetEnv, n_envs=4, max_skip=4, gamma=0.9, seed=0)
-    model = LazyPPO("MlpPolicy", env, max_skip=4, gamma=0.9, n_steps=64, batch_size=64, skip_lr_scale=5.0, seed=0)
+    model = LazyPPO(
+        "MlpPolicy",
+        env,
+        max_skip=4,
+        gamma=0.9,
+        n_steps=64,
+        batch_size=64,
+        skip_lr_scale=5.0,
+        seed=0,
+        policy_kwargs=dict(initial_no_skip_prob=None),  # SB3's orthogonal init: nearly uniform over k
+    )
     start = evaluate_lazy_policy(model, TargetEnv(), n_eval_episodes=5, count_flops=False, deterministic=False)
     assert start["skip_ratio"] > 0.5
     model.learn(80_000)

@@ -101,17 +101,22 @@ def small_ppo():
 
 
 @pytest.mark.parametrize("trainable", ["heads", "all"])
-def test_from_ppo_acts_like_the_ppo_and_skips_almost_nothing(small_ppo, trainable):
+def test_from_ppo_acts_like_the_ppo_and_starts_at_the_target(small_ppo, trainable):
     model = LazyPPO.from_ppo(small_ppo, env="CartPole-v1", max_skip=9, target_skip_ratio=0.5, trainable=trainable, seed=0)
     rng = np.random.default_rng(0)
     obs = rng.uniform(-0.5, 0.5, size=(256, 4)).astype(np.float32)
     ppo_actions, _ = small_ppo.predict(obs, deterministic=True)
     lazy_actions, _ = model.predict(obs, deterministic=True)
     np.testing.assert_array_equal(lazy_actions[:, 1], ppo_actions)
-    np.testing.assert_array_equal(lazy_actions[:, 0], 0)
-    # the stochastic skip ratio at the start is below 0.1
+    # the skip head starts state-independent, at the target: the sampled skip ratio is 0.5
     stochastic, _ = model.predict(np.repeat(obs, 8, axis=0), deterministic=False)
-    assert skip_ratio(stochastic[:, 0] + 1) < 0.1
+    assert abs(skip_ratio(stochastic[:, 0] + 1) - 0.5) < 0.05
+    # whatever k is drawn, the deterministic action is the PPO's (zero weights on onehot(k))
+    with th.no_grad():
+        distribution = model.policy.get_distribution(th.as_tensor(obs))
+        for skip in range(10):
+            modes = distribution.action_distribution(th.full((256,), skip)).mode()
+            np.testing.assert_array_equal(modes.numpy(), ppo_actions)
     th.testing.assert_close(model.policy.predict_values(th.as_tensor(obs)), small_ppo.policy.predict_values(th.as_tensor(obs)))
     trainable_names = {name for name, p in model.policy.named_parameters() if p.requires_grad}
     if trainable == "heads":

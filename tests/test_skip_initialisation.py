@@ -43,8 +43,12 @@ def test_default_initialisation_rule():
     assert default_skip_initialisation({"net_arch": [8]}, 0.0) == {"net_arch": [8], "initial_no_skip_prob": 0.99}
     assert default_skip_initialisation({"initial_no_skip_prob": 0.9}, 0.6) == {"initial_no_skip_prob": 0.9}
     assert default_skip_initialisation({"initial_skip_ratio": 0.3}, 0.6) == {"initial_skip_ratio": 0.3}
-    user = {"initial_skip_ratio": None}
-    assert default_skip_initialisation(user, 0.5) == {"initial_skip_ratio": 0.5} and user == {"initial_skip_ratio": None}
+    # an explicit None keeps SB3's orthogonal init; the user's dict is not modified
+    user = {"initial_no_skip_prob": None}
+    assert default_skip_initialisation(user, 0.5) == {"initial_no_skip_prob": None}
+    user = {"net_arch": [8]}
+    default_skip_initialisation(user, 0.5)
+    assert user == {"net_arch": [8]}
 
 
 def test_both_initialisations_are_refused():

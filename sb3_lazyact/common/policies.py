@@ -80,20 +80,20 @@ UNCONSTRAINED_NO_SKIP_PROB = 0.99
 
 def default_skip_initialisation(policy_kwargs: dict[str, Any] | None, target_skip_ratio: float) -> dict[str, Any]:
     """
-    The skip head's default starting point, unless ``policy_kwargs`` sets ``initial_no_skip_prob`` or
-    ``initial_skip_ratio``: at the target (``initial_skip_ratio = target_skip_ratio``, the maximum-entropy ``pi_k``
-    with that skip ratio) when the target is above 0, so that the constraint holds from the first rollout and the
-    multiplier only has to keep it there; ``P(k = 0) = 0.99`` at target 0, so that a policy asked for no skipping
-    starts as a plain policy and skips only where its reward says so.
+    The skip head's default starting point, unless ``policy_kwargs`` has an ``initial_no_skip_prob`` or an
+    ``initial_skip_ratio`` key (both set to None: SB3's orthogonal init, nearly uniform over k):
+
+    - target above 0: ``initial_skip_ratio = target_skip_ratio``, the maximum-entropy ``pi_k`` with that skip
+      ratio, so that the constraint holds from the first rollout and the multiplier only has to keep it there;
+    - target 0: ``P(k = 0) = 0.99``, so that a policy asked for no skipping starts as a plain policy and skips only
+      where its reward says so.
 
     :param policy_kwargs: The user's policy arguments (not modified)
     :param target_skip_ratio: eps
     :return: The policy arguments with the default added
     """
     policy_kwargs = dict(policy_kwargs or {})
-    if policy_kwargs.get("initial_no_skip_prob") is None and policy_kwargs.get("initial_skip_ratio") is None:
-        policy_kwargs.pop("initial_no_skip_prob", None)
-        policy_kwargs.pop("initial_skip_ratio", None)
+    if "initial_no_skip_prob" not in policy_kwargs and "initial_skip_ratio" not in policy_kwargs:
         if target_skip_ratio > 0.0:
             policy_kwargs["initial_skip_ratio"] = float(target_skip_ratio)
         else:

@@ -71,6 +71,27 @@ PPO_INHERITED_ARGUMENTS = (
     "max_grad_norm",
 )
 
+# SB3 PPO's defaults, in primitive steps; LazyPPO's defaults are these converted to decisions at the target
+SB3_PPO_N_STEPS = 2048
+SB3_PPO_BATCH_SIZE = 64
+
+
+def decisions_at_target(primitive_steps: int, batch_size: int, target_skip_ratio: float) -> tuple[int, int]:
+    """
+    Convert a PPO's rollout length and mini-batch size (primitive steps) to decisions: at the target a decision
+    spans ``1 / (1 - eps)`` primitive steps, so ``n_steps = max(1, round(primitive_steps * (1 - eps)))`` decisions
+    span about ``primitive_steps`` once the policy skips at the target, and the mini-batch is scaled by the same
+    factor (at least 2), which keeps the number of mini-batches per epoch.
+
+    :param primitive_steps: The PPO's ``n_steps``
+    :param batch_size: The PPO's ``batch_size``
+    :param target_skip_ratio: eps
+    :return: ``(n_steps, batch_size)`` in decisions
+    """
+    decision_fraction = 1.0 - target_skip_ratio
+    return max(1, round(primitive_steps * decision_fraction)), max(2, round(batch_size * decision_fraction))
+
+
 _PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
     ActorCriticPolicy: "MlpPolicy",
     ActorCriticCnnPolicy: "CnnPolicy",
@@ -149,7 +170,11 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         same units on every task (alpha = 1: equal weight), whatever the scale of the rewards
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (its gradient carries
         a weaker signal than the action head's: the effect of a skip length shows only in later rewards)
-    (the other parameters are those of SB3's ``PPO``; ``n_steps`` counts decisions)
+    :param n_steps: Decisions per env per rollout; default SB3 PPO's 2048 primitive steps converted to decisions at
+        the target, ``round(2048 * (1 - eps))`` (see :func:`decisions_at_target`), so that at eps 0 a LazyPPO
+        collects the rollouts of SB3's default PPO
+    :param batch_size: Decisions per mini-batch; default SB3 PPO's 64 scaled the same way (at least 2)
+    (the other parameters are those of SB3's ``PPO``)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {  # type: ignore[assignment]
@@ -176,8 +201,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         cost_horizon: str = "myopic",
         lagrangian_callback: LagrangianCallback | None = None,
         learning_rate: float | Schedule = 3e-4,
-        n_steps: int = 512,
-        batch_size: int = 64,
+        n_steps: int | None = None,
+        batch_size: int | None = None,
         n_epochs: int = 10,
         gamma: float = 0.99,
         gae_lambda: float = 0.95,
@@ -240,6 +265,11 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
         else:
             check_target_skip_ratio(lagrangian_callback.target_skip_ratio, self.max_skip)
+        default_n_steps, default_batch_size = decisions_at_target(
+            SB3_PPO_N_STEPS, SB3_PPO_BATCH_SIZE, lagrangian_callback.target_skip_ratio
+        )
+        n_steps = default_n_steps if n_steps is None else n_steps
+        batch_size = default_batch_size if batch_size is None else batch_size
         # As in SB3's PPO: advantage normalisation needs two samples per mini-batch
         if normalize_advantage:
             check_int_at_least("batch_size", batch_size, 2, "decisions per mini-batch; 1 only with normalize_advantage=False")
@@ -827,10 +857,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                     "(an env id, a gymnasium env or sb3_lazyact.make_lazy_vec_env(...))"
                 )
         # PPO's n_steps counts primitive steps, LazyPPO's decisions: at the target a decision spans 1 / (1 - eps)
-        decision_fraction = 1.0 - check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
         inherited: dict[str, Any] = {name: getattr(ppo_model, name) for name in PPO_INHERITED_ARGUMENTS}
-        inherited["n_steps"] = max(1, round(ppo_model.n_steps * decision_fraction))
-        inherited["batch_size"] = max(2, round(ppo_model.batch_size * decision_fraction))
+        inherited["n_steps"], inherited["batch_size"] = decisions_at_target(
+            ppo_model.n_steps, ppo_model.batch_size, check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
+        )
         inherited.update(kwargs)
         policy_kwargs = dict(ppo_model.policy_kwargs)
         policy_kwargs.update(inherited.pop("policy_kwargs", None) or {})
