@@ -21,7 +21,7 @@ def test_reward_steps_and_cost_of_a_full_repeat():
     assert obs[0] == 3.0
     assert reward == pytest.approx(1 + GAMMA * 2 + GAMMA**2 * 3)
     assert not terminated and not truncated
-    assert info["lazyact"] == {"steps": 3, "skip": 2, "cost": 1.0, "undiscounted_reward": 6.0}
+    assert info["lazyact"] == {"steps": 3, "skip": 2, "cost": 1.0, "undiscounted_reward": 6.0, "stop": "repeat_done"}
     assert info["t"] == 3  # the inner env's last info is kept
     assert env.unwrapped.actions == [1, 1, 1]
 

@@ -1,7 +1,7 @@
 """Rollout buffers for semi-MDP decisions: cost, cost value and a per-decision discount gamma^n."""
 
 from collections.abc import Generator
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -21,6 +21,7 @@ class LazyRolloutBufferSamples(NamedTuple):
     cost_advantages: th.Tensor
     cost_returns: th.Tensor
     old_skip_log_prob: th.Tensor
+    action_masks: th.Tensor | None = None
 
 
 class LazyDictRolloutBufferSamples(NamedTuple):
@@ -34,6 +35,7 @@ class LazyDictRolloutBufferSamples(NamedTuple):
     cost_advantages: th.Tensor
     cost_returns: th.Tensor
     old_skip_log_prob: th.Tensor
+    action_masks: th.Tensor | None = None
 
 
 def semi_mdp_gae(
@@ -77,13 +79,29 @@ def semi_mdp_gae(
 
 
 class _LazyBufferMixin:
-    """The fields and computations the two LazyAct rollout buffers add to SB3's."""
+    """
+    The fields and computations the two LazyAct rollout buffers add to SB3's, and the action masks of the
+    decisions (as in sb3-contrib's ``MaskableRolloutBuffer``): with ``action_mask_size`` set, each decision's mask
+    of its inner action is stored (all True where ``add`` gets none) and returned as ``action_masks`` by ``get``,
+    so that ``train()`` recomputes the log-probabilities under the masks the actions were chosen with.
+    """
 
     _extra_names = ("cost_values", "cost_advantages", "cost_returns", "skip_log_probs")
     buffer_size: int
     n_envs: int
     pos: int
     generator_ready: bool
+    action_mask_size: int | None = None
+    has_action_masks: bool = False
+
+    def __init__(self, *args: Any, action_mask_size: int | None = None, **kwargs: Any) -> None:
+        """
+        :param action_mask_size: Entries of one action mask of the inner action (see
+            :func:`sb3_lazyact.common.masks.action_mask_size`); None stores no masks
+        (the other parameters are those of SB3's buffer)
+        """
+        self.action_mask_size = action_mask_size
+        super().__init__(*args, **kwargs)
 
     def _reset_lazy(self) -> None:
         shape = (self.buffer_size, self.n_envs)
@@ -94,6 +112,9 @@ class _LazyBufferMixin:
         self.discounts = np.zeros(shape, dtype=np.float32)
         self.primitive_steps = np.zeros(shape, dtype=np.int64)
         self.skip_log_probs = np.zeros(shape, dtype=np.float32)
+        if self.action_mask_size is not None:
+            self.action_masks = np.ones((*shape, self.action_mask_size), dtype=bool)
+        self.has_action_masks = False
 
     def _add_lazy(
         self,
@@ -102,9 +123,18 @@ class _LazyBufferMixin:
         discount: np.ndarray,
         primitive_steps: np.ndarray,
         skip_log_prob: th.Tensor | None,
+        action_masks: np.ndarray | None = None,
     ) -> None:
         # Called after the parent's add(), which advanced self.pos
         index = self.pos - 1
+        if action_masks is not None:
+            if self.action_mask_size is None:
+                raise ValueError(
+                    "action_masks given to a rollout buffer built without action_mask_size (a Box inner action "
+                    "cannot be masked)"
+                )
+            self.action_masks[index] = np.asarray(action_masks, dtype=bool).reshape(self.n_envs, self.action_mask_size)
+            self.has_action_masks = True
         if skip_log_prob is not None:
             self.skip_log_probs[index] = skip_log_prob.clone().cpu().numpy().flatten()
         self.costs[index] = np.asarray(cost)
@@ -155,9 +185,18 @@ class _LazyBufferMixin:
         if not self.generator_ready:
             for name in self._extra_names:
                 self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])  # type: ignore[attr-defined]
+            if self.action_mask_size is not None:
+                self.action_masks = self.swap_and_flatten(self.action_masks)  # type: ignore[attr-defined]
 
-    def _lazy_tensors(self, batch_inds: np.ndarray) -> list[th.Tensor]:
-        return [self.to_torch(self.__dict__[name][batch_inds].flatten()) for name in self._extra_names]  # type: ignore[attr-defined]
+    def _lazy_tensors(self, batch_inds: np.ndarray) -> list[th.Tensor | None]:
+        tensors: list[th.Tensor | None] = [
+            self.to_torch(self.__dict__[name][batch_inds].flatten())  # type: ignore[attr-defined]
+            for name in self._extra_names
+        ]
+        masks = None
+        if self.has_action_masks:
+            masks = th.as_tensor(self.action_masks[batch_inds].reshape(-1, self.action_mask_size), device=self.device)  # type: ignore[attr-defined]
+        return [*tensors, masks]
 
 
 class LazyRolloutBuffer(_LazyBufferMixin, RolloutBuffer):
@@ -184,6 +223,7 @@ class LazyRolloutBuffer(_LazyBufferMixin, RolloutBuffer):
         discount: np.ndarray,
         primitive_steps: np.ndarray,
         skip_log_prob: th.Tensor | None = None,
+        action_masks: np.ndarray | None = None,
     ) -> None:
         """
         ``log_prob`` is the joint log-probability of ``(k, a)``; ``skip_log_prob`` its skip factor.
@@ -193,10 +233,12 @@ class LazyRolloutBuffer(_LazyBufferMixin, RolloutBuffer):
         :param discount: ``gamma^n`` of each decision
         :param primitive_steps: n, the number of primitive steps each decision executed
         :param skip_log_prob: ``log pi_k(k | s)`` of each decision
+        :param action_masks: The masks of the inner action the decisions were made under, ``(n_envs, mask size)``
+            (needs ``action_mask_size``), or None
         (the other parameters are those of SB3's ``RolloutBuffer.add``)
         """
         super().add(obs, action, reward, episode_start, value, log_prob)
-        self._add_lazy(cost, cost_value, discount, primitive_steps, skip_log_prob)
+        self._add_lazy(cost, cost_value, discount, primitive_steps, skip_log_prob, action_masks)
 
     def get(self, batch_size: int | None = None) -> Generator[LazyRolloutBufferSamples, None, None]:  # type: ignore[override]
         self._flatten_lazy()
@@ -227,10 +269,11 @@ class LazyDictRolloutBuffer(_LazyBufferMixin, DictRolloutBuffer):
         discount: np.ndarray,
         primitive_steps: np.ndarray,
         skip_log_prob: th.Tensor | None = None,
+        action_masks: np.ndarray | None = None,
     ) -> None:
         """See :meth:`LazyRolloutBuffer.add`."""
         super().add(obs, action, reward, episode_start, value, log_prob)
-        self._add_lazy(cost, cost_value, discount, primitive_steps, skip_log_prob)
+        self._add_lazy(cost, cost_value, discount, primitive_steps, skip_log_prob, action_masks)
 
     def get(self, batch_size: int | None = None) -> Generator[LazyDictRolloutBufferSamples, None, None]:  # type: ignore[override]
         self._flatten_lazy()

@@ -18,6 +18,8 @@ from sb3_lazyact.common.distributions import deterministic_skip_length
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 
 EXPORT_FORMATS = ("onnx", "torchscript")
+# The logit sb3-contrib's MaskableCategorical gives a masked-out choice
+MASKED_LOGIT = -1e8
 QUANTIZED_DTYPES = (th.qint8, th.float16)
 
 
@@ -177,10 +179,13 @@ class DeterministicLazyActor(nn.Module):
             self.register_buffer("action_low", th.as_tensor(inner.low, dtype=th.float32), persistent=False)
             self.register_buffer("action_high", th.as_tensor(inner.high, dtype=th.float32), persistent=False)
 
-    def forward(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def forward(self, obs: th.Tensor, action_masks: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
         """
         :param obs: Batch of observations, in the layout of the policy's observation space (or channel-last
             images with ``transpose_image=True``)
+        :param action_masks: Boolean masks of the (discrete) inner action, ``(batch, sum(nvec))`` in sb3-contrib's
+            layout: the action is the mode among the allowed choices, as ``predict(obs, action_masks=...)`` gives it;
+            the skip length is not masked. None: no masking
         :return: ``(k, action)``
         """
         latent = self.policy_net(self.features_extractor(self.preprocess(obs)))
@@ -194,6 +199,8 @@ class DeterministicLazyActor(nn.Module):
             params = self.action_net(th.cat([latent, one_hot], dim=1))
         else:
             params = self.action_net(latent)
+        if action_masks is not None:
+            params = th.where(action_masks, params, th.full_like(params, MASKED_LOGIT))
         if self.is_continuous:
             return skip, th.maximum(th.minimum(params, self.action_high), self.action_low)
         if len(self.action_dims) == 1:

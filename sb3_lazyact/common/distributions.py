@@ -1,7 +1,14 @@
 """Joint distribution over the skip length k and the action a conditioned on it."""
 
+from typing import Any
+
 import torch as th
 from gymnasium import spaces
+from sb3_contrib.common.maskable.distributions import (
+    MaskableCategoricalDistribution,
+    MaskableDistribution,
+    MaskableMultiCategoricalDistribution,
+)
 from stable_baselines3.common.distributions import (
     CategoricalDistribution,
     DiagGaussianDistribution,
@@ -127,16 +134,24 @@ class SkipActionDistribution:
         :param skips: Skip lengths, shape ``(batch,)``, integer
         :return: A fresh SB3 distribution with its parameters set
         """
-        assert self.latent_pi is not None, "call proba_distribution() first"
-        if self.condition_on_skip:
-            one_hot = nn.functional.one_hot(skips.long(), self.max_skip + 1).to(self.latent_pi.dtype)
-            params = self.action_net(th.cat([self.latent_pi, one_hot], dim=1))
-        else:
-            params = self.action_net(self.latent_pi)
+        params = self.action_parameters(skips)
         distribution = make_inner_distribution(self.inner_space)
         if self.is_continuous:
             return distribution.proba_distribution(params, self.log_std)
         return distribution.proba_distribution(action_logits=params)
+
+    def action_parameters(self, skips: th.Tensor) -> th.Tensor:
+        """
+        The action head's output at the given skip lengths: ``action_net([latent, onehot(k)])``.
+
+        :param skips: Skip lengths, shape ``(batch,)``, integer
+        :return: Logits (discrete inner action) or means (``Box``)
+        """
+        assert self.latent_pi is not None, "call proba_distribution() first"
+        if self.condition_on_skip:
+            one_hot = nn.functional.one_hot(skips.long(), self.max_skip + 1).to(self.latent_pi.dtype)
+            return self.action_net(th.cat([self.latent_pi, one_hot], dim=1))
+        return self.action_net(self.latent_pi)
 
     def split(self, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
@@ -231,3 +246,53 @@ class SkipActionDistribution:
         :return: The most likely skip length per batch element
         """
         return self.skip_distribution.mode()
+
+
+def make_masked_inner_distribution(inner_space: spaces.Space) -> MaskableDistribution:
+    """
+    sb3-contrib's maskable distribution of a discrete inner action.
+
+    :param inner_space: Flat inner space from :func:`split_composite_space` (``MultiDiscrete``)
+    :return: ``MaskableCategoricalDistribution`` (one component) or ``MaskableMultiCategoricalDistribution``
+    :raises ValueError: for a ``Box`` inner space (masks apply to discrete actions only)
+    """
+    if not isinstance(inner_space, spaces.MultiDiscrete):
+        raise ValueError(
+            f"action masks apply to discrete inner actions (Discrete, MultiDiscrete, MultiBinary), got {inner_space}"
+        )
+    if len(inner_space.nvec) == 1:
+        return MaskableCategoricalDistribution(int(inner_space.nvec[0]))
+    return MaskableMultiCategoricalDistribution([int(n) for n in inner_space.nvec])
+
+
+class MaskedSkipActionDistribution(SkipActionDistribution):
+    """
+    :class:`SkipActionDistribution` whose action factor ``pi_a(a | s, k)`` gives zero probability to the actions
+    the masks rule out (sb3-contrib's ``MaskableCategorical``: masked logits set to -1e8, masked entries left out of
+    the entropy). The skip factor ``pi_k(k | s)`` is not masked.
+
+    :param masks: Boolean masks of shape ``(batch, mask size)`` in sb3-contrib's layout for the inner action
+        (``sum(nvec)`` entries, see :mod:`sb3_lazyact.common.masks`), or None for no masking
+    (the other parameters are those of ``SkipActionDistribution``)
+    """
+
+    def __init__(self, *args: Any, masks: th.Tensor | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if masks is not None:
+            make_masked_inner_distribution(self.inner_space)  # refuses a Box inner action
+        self.masks = masks
+
+    def action_distribution(self, skips: th.Tensor) -> Distribution:
+        """
+        The action distribution conditioned on the skip lengths, masked.
+
+        :param skips: Skip lengths, shape ``(batch,)``, integer
+        :return: An sb3-contrib maskable distribution with its parameters and masks set (an SB3 distribution
+            when there are no masks)
+        """
+        if self.masks is None:
+            return super().action_distribution(skips)
+        distribution = make_masked_inner_distribution(self.inner_space)
+        distribution.proba_distribution(action_logits=self.action_parameters(skips))
+        distribution.apply_masking(self.masks)
+        return distribution

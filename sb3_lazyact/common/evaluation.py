@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from sb3_contrib.common.maskable.policies import MaskableActorCriticPolicy
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import ActorCriticPolicy
@@ -18,6 +19,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_lazyact.common.deploy import deterministic_actor, quantize_acting_policy
 from sb3_lazyact.common.distributions import split_composite_space
+from sb3_lazyact.common.masks import check_action_masks, get_action_masks, is_action_allowed, is_masking_supported
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.validation import check_int_at_least
 from sb3_lazyact.common.wrappers import LazyActWrapper, composite_action_space, decode_inner_action
@@ -42,12 +44,23 @@ def is_lazy_acting(policy: Any) -> bool:
 
 def _policy_of(model: BaseAlgorithm | ActorCriticPolicy) -> ActorCriticPolicy:
     policy = model.policy if isinstance(model, BaseAlgorithm) else model
-    if not isinstance(policy, ActorCriticPolicy) and not is_lazy_acting(policy):
+    if not isinstance(policy, (ActorCriticPolicy, MaskableActorCriticPolicy)) and not is_lazy_acting(policy):
         raise TypeError(
-            f"model must be a LazyPPO or PPO model (or an actor-critic policy), or a policy with the lazy-acting "
-            f"interface ({', '.join(LAZY_ACTING_ATTRIBUTES)}) such as TempoDQN's, got {type(model).__name__}"
+            f"model must be a LazyPPO, PPO or MaskablePPO model (or an actor-critic policy), or a policy with the "
+            f"lazy-acting interface ({', '.join(LAZY_ACTING_ATTRIBUTES)}) such as TempoDQN's, got {type(model).__name__}"
         )
-    return policy
+    return policy  # type: ignore[return-value]
+
+
+def takes_action_masks(policy: Any) -> bool:
+    """
+    Whether the runner hands action masks to ``policy``'s forward pass: a LazyAct policy, or sb3-contrib's
+    ``MaskableActorCriticPolicy`` (MaskablePPO's).
+
+    :param policy: The policy
+    :return: True if its ``_predict`` takes ``action_masks``
+    """
+    return isinstance(policy, (LazyActorCriticPolicy, MaskableActorCriticPolicy))
 
 
 class LazyRunner:
@@ -67,6 +80,13 @@ class LazyRunner:
 
     The observations the network runs on are checked first: a NaN or infinite entry raises a ValueError (SB3's
     ``predict`` fails on them too, while the actor module would pick an arbitrary action).
+
+    Action masks (``act(obs, action_masks=...)``, sb3-contrib's layout, one row per env): before an env takes its
+    next queued action the runner checks it against that env's current mask; an action the mask now rules out
+    clears the queue, so the network decides again at that state (a *forced decision*, counted in ``inferences``
+    and in ``forced_decisions``) and the invalid action is never returned. The deciding envs' masks go into the
+    forward pass of policies that take them (LazyAct policies and MaskablePPO's, see :func:`takes_action_masks`;
+    the skip length is not masked); a policy that does not (PPO, TempoDQN) decides unmasked.
 
     Counters: ``steps``, ``inferences``, ``forward_calls`` and ``inference_seconds`` sum over all envs since the
     runner was built; ``env_steps``, ``env_inferences`` and ``env_inference_seconds`` hold the same per env (the
@@ -127,6 +147,8 @@ class LazyRunner:
         self.env_steps = np.zeros(n_envs, dtype=np.int64)
         self.env_inferences = np.zeros(n_envs, dtype=np.int64)
         self.env_inference_seconds = np.zeros(n_envs, dtype=np.float64)
+        self.forced_decisions = 0
+        self.env_forced_decisions = np.zeros(n_envs, dtype=np.int64)
 
     def reset(self, episode_starts: np.ndarray | list[bool] | None = None) -> None:
         """
@@ -150,23 +172,27 @@ class LazyRunner:
         """``"actor_module"`` or ``"predict"``: how decisions are computed (see the class docstring)."""
         return "predict" if self._actor is None else "actor_module"
 
-    def _forward(self, obs_tensor: Any) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    def _forward(self, obs_tensor: Any, masks: th.Tensor | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         # The timed region: the network forward (with its preprocessing and the mode / sampling), nothing else
+        mask_arguments: dict[str, Any] = {} if masks is None else {"action_masks": masks}
         start = time.perf_counter()
         with th.no_grad():
             if self._actor is None:
-                output: Any = self.acting_policy._predict(obs_tensor, deterministic=self.deterministic)
+                output: Any = self.acting_policy._predict(obs_tensor, deterministic=self.deterministic, **mask_arguments)
             else:
-                output = self._actor(obs_tensor)
+                output = self._actor(obs_tensor, **mask_arguments)
         self.inference_seconds += time.perf_counter() - start
         if isinstance(output, tuple):
             return output[0].cpu().numpy(), output[1].cpu().numpy()
         return output.cpu().numpy()
 
-    def _decide(self, observations: Any) -> list[tuple[int, Any]]:
+    def _decide(self, observations: Any, masks: np.ndarray | None = None) -> list[tuple[int, Any]]:
         with th.no_grad():
             obs_tensor, _ = self.acting_policy.obs_to_tensor(observations)
-        output = self._forward(obs_tensor)
+        mask_tensor = None
+        if masks is not None and takes_action_masks(self.policy):
+            mask_tensor = th.as_tensor(masks, device=self.policy.device)
+        output = self._forward(obs_tensor, mask_tensor)
         if isinstance(output, tuple):  # DeterministicLazyActor: (k, a)
             skips, inner_actions = output
             actions = np.concatenate(
@@ -191,13 +217,24 @@ class LazyRunner:
                 decisions.append((0, raw))
         return decisions
 
-    def act(self, observations: Any) -> np.ndarray:
+    def act(self, observations: Any, action_masks: Any = None) -> np.ndarray:
         """
-        One primitive action per env; the network runs only for envs whose queue is empty.
+        One primitive action per env; the network runs only for envs whose queue is empty (or whose queued action
+        the env's mask now rules out).
 
         :param observations: Batched observations of the ``n_envs`` envs (as a VecEnv returns them)
+        :param action_masks: The envs' current action masks, ``(n_envs, mask size)`` in sb3-contrib's layout (e.g.
+            ``sb3_contrib.common.maskable.utils.get_action_masks(vec_env)``), or None
         :return: Batched raw actions, ready for ``VecEnv.step``
         """
+        masks = None
+        if action_masks is not None:
+            masks = check_action_masks(action_masks, self._masked_space, self.n_envs)
+            for index, queue in enumerate(self._queues):
+                if queue and not is_action_allowed(masks[index], queue[0], self._masked_space):
+                    self._queues[index] = []
+                    self.forced_decisions += 1
+                    self.env_forced_decisions[index] += 1
         empty = [index for index, queue in enumerate(self._queues) if not queue]
         if empty:
             if isinstance(observations, dict):
@@ -206,7 +243,8 @@ class LazyRunner:
                 subset = np.asarray(observations)[empty]
             _check_finite_observations(subset, empty)
             seconds_before = self.inference_seconds
-            for index, (skip, inner) in zip(empty, self._decide(subset), strict=False):
+            decisions = self._decide(subset, None if masks is None else masks[empty])
+            for index, (skip, inner) in zip(empty, decisions, strict=False):
                 self._queues[index] = [inner] * (skip + 1)
             self.env_inferences[empty] += 1
             self.env_inference_seconds[empty] += (self.inference_seconds - seconds_before) / len(empty)
@@ -214,6 +252,11 @@ class LazyRunner:
         self.env_steps += 1
         chosen = [queue.pop(0) for queue in self._queues]
         return np.stack([np.asarray(action) for action in chosen])
+
+    @property
+    def _masked_space(self) -> spaces.Space:
+        # The space of the queued actions, which the masks are checked against (flat, 0-based for a lazy policy)
+        return self.inner_action_space if self.is_lazy else self.raw_action_space
 
     def to_env_action(self, flat_inner: np.ndarray, env_action_space: spaces.Space) -> Any:
         """
@@ -381,6 +424,10 @@ def evaluate_lazy_policy(
     evaluation stops (SB3's ``evaluate_policy`` leaves those out of its statistics the same way). ``forward_calls``
     counts every batched forward pass that ran.
 
+    Where the env has action masks (an ``action_masks()`` method, e.g. sb3-contrib's ``ActionMasker``) they are read
+    at every primitive step and given to the runner (see :class:`LazyRunner`): a queued action the mask rules out
+    forces a new decision, counted in ``inferences`` and ``forced_decisions``.
+
     A model with an ``evaluate_lazy(env, n_eval_episodes=, deterministic=, count_flops=)`` method evaluates
     itself with it: :class:`sb3_lazyact.LazyMAPPO` runs per-agent action queues
     (:func:`sb3_lazyact.mappo.evaluate_lazy_mappo`); ``env`` is then a function returning a new PettingZoo
@@ -388,7 +435,7 @@ def evaluate_lazy_policy(
     primitive steps, ``inferences`` the agents' actor rows, ``mean_reward`` the episode reward summed over the
     agents). ``acting_policy``, ``quantize`` and ``use_actor_module`` do not apply to it (a ValueError if set).
 
-    :param model: A LazyPPO or PPO model, or its policy, or a LazyMAPPO model
+    :param model: A LazyPPO, PPO or MaskablePPO model, or its policy, or a LazyMAPPO model
     :param env: Raw env id, gymnasium env or VecEnv (without LazyActWrapper); for LazyMAPPO a ParallelEnv factory
     :param n_eval_episodes: Episodes to run (>= 1)
     :param deterministic: Use the mode of the policy
@@ -400,8 +447,9 @@ def evaluate_lazy_policy(
         does not count quantised kernels)
     :param use_actor_module: See :class:`LazyRunner`
     :return: ``mean_reward``, ``std_reward`` (undiscounted primitive returns), ``mean_length``,
-        ``skip_ratio``, ``inferences``, ``forward_calls``, ``steps`` (primitive), ``flops_per_inference``,
-        ``flops`` (both of the float model), ``inference_seconds``, ``torch_threads``, ``quantized``,
+        ``skip_ratio``, ``inferences``, ``forward_calls``, ``forced_decisions`` (decisions forced by a mask that
+        ruled out the queued action), ``action_masks`` (whether the env gave masks), ``steps`` (primitive),
+        ``flops_per_inference``, ``flops`` (both of the float model), ``inference_seconds``, ``torch_threads``, ``quantized``,
         ``acting_path`` (and ``episode_rewards``, ``episode_lengths``)
     :raises ValueError: for an observation with NaN or inf entries where the network would run on it (see
         :class:`LazyRunner`), among the argument checks
@@ -439,8 +487,10 @@ def evaluate_lazy_policy(
     episode_start_steps = np.zeros(n_envs, dtype=np.int64)
     episode_start_inferences = np.zeros(n_envs, dtype=np.int64)
     episode_start_seconds = np.zeros(n_envs, dtype=np.float64)
-    counted_steps = counted_inferences = 0
+    episode_start_forced = np.zeros(n_envs, dtype=np.int64)
+    counted_steps = counted_inferences = counted_forced = 0
     counted_seconds = 0.0
+    use_masks = is_masking_supported(vec_env)
     episode_counts = np.zeros(n_envs, dtype=int)
     episode_count_targets = np.array([(n_eval_episodes + i) // n_envs for i in range(n_envs)], dtype=int)
     current_rewards = np.zeros(n_envs)
@@ -448,7 +498,7 @@ def evaluate_lazy_policy(
     env_action_space = vec_env.action_space
     observations = vec_env.reset()
     while (episode_counts < episode_count_targets).any():
-        queued = runner.act(observations)
+        queued = runner.act(observations, action_masks=get_action_masks(vec_env) if use_masks else None)
         actions = [runner.to_env_action(action, env_action_space) for action in queued]
         observations, rewards, dones, infos = vec_env.step(np.stack([np.asarray(a) for a in actions]))
         current_rewards += rewards
@@ -470,7 +520,9 @@ def evaluate_lazy_policy(
                 counted_steps += int(runner.env_steps[index] - episode_start_steps[index])
                 counted_inferences += int(runner.env_inferences[index] - episode_start_inferences[index])
                 counted_seconds += float(runner.env_inference_seconds[index] - episode_start_seconds[index])
+                counted_forced += int(runner.env_forced_decisions[index] - episode_start_forced[index])
             episode_start_steps[index] = runner.env_steps[index]
+            episode_start_forced[index] = runner.env_forced_decisions[index]
             episode_start_inferences[index] = runner.env_inferences[index]
             episode_start_seconds[index] = runner.env_inference_seconds[index]
         current_rewards[dones] = 0
@@ -486,6 +538,8 @@ def evaluate_lazy_policy(
         "skip_ratio": 1.0 - counted_inferences / counted_steps,
         "inferences": counted_inferences,
         "forward_calls": runner.forward_calls,
+        "forced_decisions": counted_forced,
+        "action_masks": use_masks,
         "steps": counted_steps,
         "flops_per_inference": flops_per_inference,
         "flops": None if flops_per_inference is None else flops_per_inference * counted_inferences,

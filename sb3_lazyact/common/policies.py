@@ -18,10 +18,12 @@ from torch import nn
 
 from sb3_lazyact.common.distributions import (
     DETERMINISTIC_SKIP_RULES,
+    MaskedSkipActionDistribution,
     SkipActionDistribution,
     make_inner_distribution,
     split_composite_space,
 )
+from sb3_lazyact.common.masks import masks_as_tensor
 
 
 def no_skip_bias(max_skip: int, no_skip_prob: float) -> th.Tensor:
@@ -194,9 +196,9 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         pi_features, vf_features = features
         return self.mlp_extractor.forward_actor(pi_features), self.mlp_extractor.forward_critic(vf_features)
 
-    def _distribution_from_latent(self, latent_pi: th.Tensor) -> SkipActionDistribution:
+    def _distribution_from_latent(self, latent_pi: th.Tensor, action_masks: Any = None) -> SkipActionDistribution:
         skip_input = latent_pi.detach() if self.detach_skip_features else latent_pi
-        distribution = SkipActionDistribution(
+        arguments = (
             self.max_skip,
             self.inner_action_space,
             self.action_net,
@@ -204,49 +206,88 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
             self.condition_action_on_skip,
             self.deterministic_skip,
         )
+        if action_masks is None:
+            distribution = SkipActionDistribution(*arguments)
+        else:
+            masks = masks_as_tensor(action_masks, self.inner_action_space, latent_pi.shape[0], latent_pi.device)
+            distribution = MaskedSkipActionDistribution(*arguments, masks=masks)
         return distribution.proba_distribution(self.skip_net(skip_input), latent_pi)
 
     def forward(  # type: ignore[override]
-        self, obs: PyTorchObs, deterministic: bool = False
+        self, obs: PyTorchObs, deterministic: bool = False, action_masks: Any = None
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """
         Forward pass in all the networks.
 
         :param obs: Observation
         :param deterministic: Whether to sample or use deterministic actions
+        :param action_masks: Masks of the inner action, one row per observation (sb3-contrib's layout, see
+            :mod:`sb3_lazyact.common.masks`); the skip length is not masked. None: no masking
         :return: flat actions ``[k, *a]``, reward values, cost values, ``log pi_k(k | s)``, ``log pi_a(a | s, k)``
         """
         latent_pi, latent_vf = self._latents(obs)
-        distribution = self._distribution_from_latent(latent_pi)
+        distribution = self._distribution_from_latent(latent_pi, action_masks)
         actions = distribution.get_actions(deterministic=deterministic)
         skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
         return actions, self.value_net(latent_vf), self.cost_value_net(latent_vf), skip_log_prob, action_log_prob
 
     def evaluate_actions(  # type: ignore[override]
-        self, obs: PyTorchObs, actions: th.Tensor
+        self, obs: PyTorchObs, actions: th.Tensor, action_masks: Any = None
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """
         Evaluate flat actions under the current policy.
 
         :param obs: Observation
         :param actions: Flat actions ``[k, *a]``
+        :param action_masks: The masks the actions were chosen under (see :meth:`forward`), or None
         :return: reward values, cost values, ``log pi_k(k | s)``, ``log pi_a(a | s, k)``, skip entropy and
             action entropy (at the given k)
         """
         latent_pi, latent_vf = self._latents(obs)
-        distribution = self._distribution_from_latent(latent_pi)
+        distribution = self._distribution_from_latent(latent_pi, action_masks)
         return (self.value_net(latent_vf), self.cost_value_net(latent_vf), *distribution.log_prob_and_entropy(actions))
 
-    def get_distribution(self, obs: PyTorchObs) -> SkipActionDistribution:  # type: ignore[override]
+    def get_distribution(self, obs: PyTorchObs, action_masks: Any = None) -> SkipActionDistribution:  # type: ignore[override]
         """
         :param obs: Observation
+        :param action_masks: Masks of the inner action (see :meth:`forward`), or None
         :return: The joint skip/action distribution
         """
         features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
-        return self._distribution_from_latent(self.mlp_extractor.forward_actor(features))
+        return self._distribution_from_latent(self.mlp_extractor.forward_actor(features), action_masks)
 
-    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        return self.get_distribution(observation).get_actions(deterministic=deterministic)
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False, action_masks: Any = None) -> th.Tensor:
+        return self.get_distribution(observation, action_masks).get_actions(deterministic=deterministic)
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        action_masks: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        SB3's ``predict``, with sb3-contrib's ``action_masks`` (as ``MaskableActorCriticPolicy.predict``).
+
+        :param observation: The observation(s)
+        :param state: Unused (no recurrent state)
+        :param episode_start: Unused
+        :param deterministic: Mode instead of sampling
+        :param action_masks: Masks of the inner action, one row per observation (``sum(nvec)`` booleans each, see
+            :mod:`sb3_lazyact.common.masks`), or None; the skip length is not masked
+        :return: Flat actions ``[k, *a]`` and the state
+        """
+        if action_masks is None:
+            return super().predict(observation, state, episode_start, deterministic)
+        self.set_training_mode(False)
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        with th.no_grad():
+            actions = self._predict(obs_tensor, deterministic=deterministic, action_masks=action_masks)
+        flat_actions = actions.cpu().numpy().reshape((-1, *self.action_space.shape))  # type: ignore[misc]
+        if not vectorized_env:
+            flat_actions = flat_actions.squeeze(axis=0)
+        return flat_actions, state
 
     def predict_cost_values(self, obs: PyTorchObs) -> th.Tensor:
         """

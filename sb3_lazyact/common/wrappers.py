@@ -8,6 +8,17 @@ from gymnasium import spaces
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 
+from sb3_lazyact.common.masks import (
+    STOP_ACTION_MASKED,
+    STOP_REPEAT_DONE,
+    STOP_TERMINATED,
+    STOP_TRUNCATED,
+    action_mask_size,
+    env_action_masks,
+    is_action_allowed,
+    is_masking_supported,
+)
+
 LAZYACT_INFO_KEY = "lazyact"
 
 SUPPORTED_INNER_ACTION_SPACES = (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Box)
@@ -134,9 +145,18 @@ class LazyActWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     The reward is the discounted sum ``sum_i gamma^i r_i`` over the executed steps, so that the next
     decision is discounted by ``gamma^n`` (semi-MDP). ``info["lazyact"]`` holds ``steps`` (n, the number
     of primitive steps executed), ``cost`` (1.0: the inference spent on this decision; the algorithm turns
-    it into its constraint cost) and ``undiscounted_reward`` (``sum_i r_i``), beside the inner env's last
+    it into its constraint cost), ``undiscounted_reward`` (``sum_i r_i``) and ``stop`` (why the repeat ended:
+    ``"repeat_done"``, ``"terminated"``, ``"truncated"`` or ``"action_masked"``), beside the inner env's last
     info. Put ``Monitor`` *inside* this wrapper so that episode statistics count primitive steps and raw
     rewards (see :func:`sb3_lazyact.make_lazy_env`).
+
+    Action masks (sb3-contrib's convention): if the wrapped env has an ``action_masks()`` method (its own, or
+    ``sb3_contrib.common.wrappers.ActionMasker`` inside this wrapper), the queued action is checked against the
+    current mask before each *repeated* primitive step; once the mask rules it out the repeat stops there (``stop``
+    is ``"action_masked"``, ``steps`` the steps actually run), so the policy decides again at that state and the
+    invalid action never reaches the env. The first step of a decision is the policy's own (masked) choice and
+    is not checked. ``action_masks()`` of the wrapped env stays reachable through this wrapper (gymnasium's
+    ``get_wrapper_attr``, which sb3-contrib's ``get_action_masks`` uses).
 
     :param env: Environment to wrap
     :param max_skip: Largest skip length K (k is in ``{0, ..., K}``)
@@ -153,6 +173,13 @@ class LazyActWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.action_space = composite_action_space(env.action_space, self.max_skip)
         # Whether a Monitor sits inside this wrapper (episode statistics in primitive steps and raw rewards)
         self.monitor_inside = is_wrapped(env, Monitor)
+        # Whether the wrapped env gives action masks, checked before each repeated primitive step
+        self.uses_action_masks = is_masking_supported(env)
+        if self.uses_action_masks:
+            try:
+                action_mask_size(env.action_space)
+            except ValueError as error:
+                raise ValueError(f"LazyActWrapper: the wrapped env has action_masks() but {error}") from error
 
     def decode_action(self, action: Any) -> tuple[int, Any]:
         """
@@ -246,7 +273,8 @@ class LazyActWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """
-        Repeat the inner action ``k + 1`` times.
+        Repeat the inner action ``k + 1`` times (fewer if the episode ends or the env's action mask rules the
+        action out first).
 
         :param action: Composite action ``(k, a)`` or its flat array form
         :return: last observation, discounted reward sum, terminated, truncated, info
@@ -259,13 +287,20 @@ class LazyActWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         terminated = truncated = False
         info: dict[str, Any] = {}
         obs = None
+        stop = STOP_REPEAT_DONE
         for _ in range(skip + 1):
+            if steps > 0 and self.uses_action_masks:
+                mask = env_action_masks(self.env)
+                if mask is not None and not is_action_allowed(mask, inner_action, self.inner_action_space):
+                    stop = STOP_ACTION_MASKED
+                    break
             obs, reward, terminated, truncated, info = self.env.step(inner_action)
             discounted_reward += discount * float(reward)
             undiscounted_reward += float(reward)
             discount *= self.gamma
             steps += 1
             if terminated or truncated:
+                stop = STOP_TERMINATED if terminated else STOP_TRUNCATED
                 break
         info = dict(info)
         info[LAZYACT_INFO_KEY] = {
@@ -273,5 +308,6 @@ class LazyActWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "skip": skip,
             "cost": 1.0,
             "undiscounted_reward": undiscounted_reward,
+            "stop": stop,
         }
         return obs, discounted_reward, terminated, truncated, info

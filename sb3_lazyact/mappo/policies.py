@@ -1,38 +1,17 @@
 """Parameter-shared lazy actor and centralised critic (reward V and cost C) for LazyMAPPO."""
 
-from typing import Any
-
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.distributions import CategoricalDistribution, Distribution
 from torch import nn
 
-from sb3_lazyact.common.distributions import SkipActionDistribution, make_inner_distribution, split_composite_space
+from sb3_lazyact.common.distributions import (
+    MaskedSkipActionDistribution,
+    make_inner_distribution,
+    split_composite_space,
+)
 from sb3_lazyact.common.policies import no_skip_bias
 from sb3_lazyact.common.wrappers import composite_action_space
-
-
-class MaskedSkipActionDistribution(SkipActionDistribution):
-    """
-    :class:`sb3_lazyact.common.distributions.SkipActionDistribution` whose (categorical) action factor gives
-    zero probability to the actions an env's action mask rules out.
-
-    :param masks: Boolean masks of shape ``(batch, n_actions)``, or None for no masking
-    (the other parameters are those of ``SkipActionDistribution``)
-    """
-
-    def __init__(self, *args: Any, masks: th.Tensor | None = None, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.masks = masks
-
-    def action_distribution(self, skips: th.Tensor) -> Distribution:
-        distribution = super().action_distribution(skips)
-        if self.masks is not None and isinstance(distribution, CategoricalDistribution):
-            logits = distribution.distribution.logits
-            masked = th.where(self.masks, logits, th.full_like(logits, -1e8))
-            distribution.proba_distribution(action_logits=masked)
-        return distribution
 
 
 def _mlp(input_dim: int, net_arch: list[int], activation_fn: type[nn.Module]) -> tuple[nn.Sequential, int]:

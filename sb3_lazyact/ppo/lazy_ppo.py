@@ -11,6 +11,13 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from sb3_contrib import MaskablePPO
+from sb3_contrib.common.maskable.policies import (
+    MaskableActorCriticCnnPolicy,
+    MaskableActorCriticPolicy,
+    MaskableMultiInputActorCriticPolicy,
+)
+from sb3_contrib.common.wrappers import ActionMasker
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import (
     BaseCallback,
@@ -34,8 +41,10 @@ from stable_baselines3.common.utils import FloatSchedule, explained_variance, ob
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack, VecNormalize, unwrap_vec_wrapper
 
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
+from sb3_lazyact.common.distributions import split_composite_space
 from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, make_lagrangian_callback
 from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
+from sb3_lazyact.common.masks import action_mask_size, get_action_masks, is_masking_supported
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
 from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
@@ -75,7 +84,11 @@ _PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
     ActorCriticPolicy: "MlpPolicy",
     ActorCriticCnnPolicy: "CnnPolicy",
     MultiInputActorCriticPolicy: "MultiInputPolicy",
+    MaskableActorCriticPolicy: "MlpPolicy",
+    MaskableActorCriticCnnPolicy: "CnnPolicy",
+    MaskableMultiInputActorCriticPolicy: "MultiInputPolicy",
 }
+_MASKABLE_POLICIES = (MaskableActorCriticPolicy, MaskableActorCriticCnnPolicy, MaskableMultiInputActorCriticPolicy)
 
 
 class PrimitiveStepProgressBar(ProgressBarCallback):
@@ -373,6 +386,14 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 f"gamma mismatch: the model has gamma={gamma} but the env's LazyActWrapper discounts rewards inside a "
                 f"decision with gamma={sorted(set(env_gammas))}; build the env with the model's gamma"
             )
+        masked_inside = env.get_attr("uses_action_masks")
+        if any(outer and not inside for outer, inside in zip(env.env_is_wrapped(ActionMasker), masked_inside, strict=True)):
+            raise ValueError(
+                "env has an ActionMasker outside its LazyActWrapper, so the wrapper cannot check the mask before each "
+                "repeated step (an action that became invalid would reach the env). Put the ActionMasker inside: "
+                "LazyActWrapper(Monitor(ActionMasker(env, mask_fn)), max_skip=..., gamma=...), e.g. "
+                "make_lazy_vec_env(env_id, ..., wrapper_class=ActionMasker, wrapper_kwargs=dict(action_mask_fn=mask_fn))"
+            )
 
     def _wrap_env_for_model(self, env: GymEnv) -> VecEnv:
         return self.make_lazy_env(env, self.max_skip, self.gamma)
@@ -393,6 +414,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         buffer_cls = LazyDictRolloutBuffer if isinstance(self.observation_space, spaces.Dict) else LazyRolloutBuffer
+        _, inner_action_space = split_composite_space(self.action_space)
         self.rollout_buffer = buffer_cls(  # type: ignore[assignment]
             self.n_steps,
             self.observation_space,  # type: ignore[arg-type]
@@ -401,6 +423,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             gamma=self.gamma,
             gae_lambda=self.gae_lambda,
             n_envs=self.n_envs,
+            action_mask_size=None if isinstance(inner_action_space, spaces.Box) else action_mask_size(inner_action_space),
         )
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
@@ -450,14 +473,21 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         callback: BaseCallback,
         rollout_buffer: LazyRolloutBuffer,
         n_rollout_steps: int,
+        use_masking: bool | None = None,
     ) -> bool:
         """
         Collect ``n_rollout_steps`` decisions per env into the rollout buffer.
+
+        Where the envs give action masks (sb3-contrib's ``action_masks()``, read with its ``get_action_masks``) the
+        action head is masked at each decision and the masks are stored with it, as in MaskablePPO; the skip head is
+        not masked. A repeat that a mask cuts short comes back with the steps actually run (see
+        :class:`sb3_lazyact.LazyActWrapper`), so its cost and ``gamma^n`` use that n.
 
         :param env: The training environment
         :param callback: Callback called at each decision
         :param rollout_buffer: Buffer to fill
         :param n_rollout_steps: Decisions to collect per env
+        :param use_masking: Read the envs' action masks; None: the setting of the current ``learn`` call
         :return: False if a callback stopped training
         """
         assert self._last_obs is not None, "No previous observation was provided"
@@ -465,11 +495,19 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         n_steps = 0
         rollout_buffer.reset()
         callback.on_rollout_start()
+        if use_masking is None:
+            use_masking = getattr(self, "_use_masking", True)
+        use_masking = bool(use_masking) and is_masking_supported(env)
+        action_masks = None
 
         while n_steps < n_rollout_steps:
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
-                actions, values, cost_values, skip_log_probs, action_log_probs = self.policy(obs_tensor)
+                if use_masking:
+                    action_masks = get_action_masks(env)
+                actions, values, cost_values, skip_log_probs, action_log_probs = self.policy(
+                    obs_tensor, action_masks=action_masks
+                )
                 log_probs = skip_log_probs + action_log_probs
             actions = actions.cpu().numpy()
             clipped_actions = actions
@@ -522,6 +560,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 discount=discounts,
                 primitive_steps=primitive_steps,
                 skip_log_prob=skip_log_probs,
+                action_masks=action_masks,
             )
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
@@ -559,7 +598,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             approx_kl_divs = []
             for rollout_data in self.rollout_buffer.get(self.batch_size):
                 values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = (
-                    self.policy.evaluate_actions(rollout_data.observations, rollout_data.actions)
+                    self.policy.evaluate_actions(
+                        rollout_data.observations, rollout_data.actions, action_masks=rollout_data.action_masks
+                    )
                 )
                 lazy_loss = lazy_ppo_loss(
                     rollout_data,
@@ -679,15 +720,21 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         tb_log_name: str = "LazyPPO",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
+        use_masking: bool = True,
     ) -> SelfLazyPPO:
         """
         Train for ``total_timesteps`` primitive environment steps (see SB3's ``learn``).
 
         With ``reset_num_timesteps=False`` training resumes: timesteps, decisions, gradient steps, alpha and
         the multiplier's measurement window carry on.
+
+        ``use_masking`` (as in MaskablePPO): mask the action head with the envs' ``action_masks()`` where they have
+        one (an env without masks trains unmasked, where MaskablePPO would refuse it). Whatever it is set to, the
+        ``LazyActWrapper`` cuts a repeat whose action the env's mask rules out.
         """
         if reset_num_timesteps:
             self._num_decisions = 0
+        self._use_masking = use_masking
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
@@ -696,6 +743,28 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        action_masks: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        The flat action ``[k, *a]`` for an observation (see SB3's ``predict``), with MaskablePPO's
+        ``action_masks``: the inner action's masks, one row per observation (e.g.
+        ``sb3_contrib.common.maskable.utils.get_action_masks(env)``); the skip length is not masked.
+
+        :param observation: The observation(s)
+        :param state: Unused (no recurrent state)
+        :param episode_start: Unused
+        :param deterministic: Mode instead of sampling
+        :param action_masks: Masks of the inner action, or None
+        :return: The flat action(s) and the state
+        """
+        return self.policy.predict(observation, state, episode_start, deterministic, action_masks=action_masks)
 
     # ------------------------------------------------------------------ loading and conversion
     @classmethod
@@ -713,14 +782,14 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         Load a LazyPPO model (see SB3's ``load``). A plain env (or id) is wrapped with the saved
         ``max_skip`` and ``gamma``; a VecEnv must match them.
 
-        :raises ValueError: for a file that is not a LazyPPO model (a plain PPO: use :meth:`from_ppo`), or an
+        :raises ValueError: for a file that is not a LazyPPO model (a plain PPO or MaskablePPO: use :meth:`from_ppo`), or an
             env whose ``max_skip``, ``gamma`` or spaces differ from the saved model's
         """
         data = read_model_data(path, device=device, custom_objects=custom_objects)
         if "max_skip" not in data or "lagrangian_callback" not in data:
             raise ValueError(
                 f"{path} is not a LazyPPO model (it has no max_skip; its policy is {_policy_name(data)}). To start "
-                "from a plain PPO model, convert it with LazyPPO.from_ppo(path, env=..., max_skip=..., "
+                "from a plain PPO or a MaskablePPO model, convert it with LazyPPO.from_ppo(path, env=..., max_skip=..., "
                 "target_skip_ratio=...)"
             )
         if env is not None:
@@ -742,7 +811,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     @classmethod
     def from_ppo(
         cls: type[SelfLazyPPO],
-        ppo_model: "PPO | str",
+        ppo_model: "PPO | MaskablePPO | str",
         env: GymEnv | str | None = None,
         max_skip: int = 9,
         target_skip_ratio: float = 0.0,
@@ -752,7 +821,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         **kwargs: Any,
     ) -> SelfLazyPPO:
         """
-        Build a LazyPPO from a pre-trained PPO (unconstrained pre-training), ready for constrained fine-tuning.
+        Build a LazyPPO from a pre-trained PPO or sb3-contrib MaskablePPO (unconstrained pre-training), ready for
+        constrained fine-tuning. From a MaskablePPO the lazy policy acts as the MaskablePPO did under the same
+        masks (``predict(obs, action_masks=...)``, and training reads the env's ``action_masks()`` as MaskablePPO
+        does).
 
         The features extractor(s), the MLP extractor, the reward value head and the action head are copied
         (the action head gets zero weights on the ``onehot(k)`` inputs), so the lazy policy starts acting as
@@ -776,7 +848,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         ``VecNormalize`` (SB3 saves it separately): pass ``env=VecNormalize.load(stats_path,
         make_lazy_vec_env(...))`` with ``norm_reward=False`` yourself.
 
-        :param ppo_model: A PPO model or the path of its zip
+        :param ppo_model: A PPO or MaskablePPO model, or the path of its zip
         :param env: Env id, gymnasium env or LazyAct VecEnv (required when the PPO has no env)
         :param max_skip: K
         :param target_skip_ratio: eps
@@ -792,17 +864,22 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 raise ValueError(f"{ppo_model} is already a LazyPPO model: load it with LazyPPO.load({str(ppo_model)!r})")
             if policy_class not in _PPO_TO_LAZY_POLICY:
                 raise ValueError(
-                    f"{ppo_model} is not a stable_baselines3 PPO model (its policy is {_policy_name(data)}); from_ppo "
-                    f"converts a PPO with one of {[c.__name__ for c in _PPO_TO_LAZY_POLICY]}"
+                    f"{ppo_model} is not a stable_baselines3 PPO or sb3_contrib MaskablePPO model (its policy is "
+                    f"{_policy_name(data)}); from_ppo converts a model with one of "
+                    f"{[c.__name__ for c in _PPO_TO_LAZY_POLICY]}"
                 )
-            ppo_model = PPO.load(ppo_model, device=device)
-        if not isinstance(ppo_model, PPO):
-            raise TypeError(f"ppo_model must be a stable_baselines3 PPO (or the path of one), got {type(ppo_model).__name__}")
+            algorithm = MaskablePPO if policy_class in _MASKABLE_POLICIES else PPO
+            ppo_model = algorithm.load(ppo_model, device=device)
+        if not isinstance(ppo_model, (PPO, MaskablePPO)):
+            raise TypeError(
+                "ppo_model must be a stable_baselines3 PPO or an sb3_contrib MaskablePPO (or the path of one), got "
+                f"{type(ppo_model).__name__}"
+            )
         ppo_policy = ppo_model.policy
         policy_name = _PPO_TO_LAZY_POLICY.get(type(ppo_policy))
         if policy_name is None:
             raise TypeError(f"unsupported PPO policy class {type(ppo_policy).__name__}: expected one of Mlp/Cnn/MultiInput")
-        if ppo_policy.use_sde:
+        if getattr(ppo_policy, "use_sde", False):
             raise ValueError("the PPO uses gSDE (use_sde=True), which LazyPPO does not support")
         if env is None:
             env = ppo_model.get_env()
@@ -912,9 +989,10 @@ def _carry_observation_statistics(ppo_normalizer: VecNormalize, env: VecEnv) -> 
     return env  # type: ignore[return-value]
 
 
-def copy_ppo_weights(ppo_policy: ActorCriticPolicy, lazy_policy: LazyActorCriticPolicy) -> None:
+def copy_ppo_weights(ppo_policy: ActorCriticPolicy | MaskableActorCriticPolicy, lazy_policy: LazyActorCriticPolicy) -> None:
     """
-    Copy a PPO policy's weights into a LazyAct policy so that both act alike (see ``LazyPPO.from_ppo``).
+    Copy a PPO (or MaskablePPO) policy's weights into a LazyAct policy so that both act alike (see
+    ``LazyPPO.from_ppo``).
 
     :param ppo_policy: Source policy
     :param lazy_policy: Destination policy (same architecture apart from the LazyAct heads)
@@ -935,7 +1013,7 @@ def copy_ppo_weights(ppo_policy: ActorCriticPolicy, lazy_policy: LazyActorCritic
         lazy_policy.action_net.weight.zero_()
         lazy_policy.action_net.weight[:, :latent_dim].copy_(ppo_policy.action_net.weight)
         lazy_policy.action_net.bias.copy_(ppo_policy.action_net.bias)
-        if lazy_policy.log_std is not None:
+        if lazy_policy.log_std is not None and isinstance(ppo_policy, ActorCriticPolicy):
             lazy_policy.log_std.copy_(ppo_policy.log_std)  # type: ignore[arg-type]
         lazy_policy.cost_value_net.weight.zero_()
         lazy_policy.cost_value_net.bias.zero_()
