@@ -85,3 +85,80 @@ class ImageEnv(gym.Env):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         self.t += 1
         return self._obs(), float(action == 1), False, self.t >= 20, {}
+
+
+def _check_mask_allows(env: gym.Env, action: Any) -> None:
+    mask = np.asarray(env.action_masks(), dtype=bool)
+    space = env.action_space
+    if isinstance(space, spaces.Discrete):
+        allowed = bool(mask[int(action) - int(space.start)])
+    elif isinstance(space, spaces.MultiBinary):
+        allowed = bool(mask[2 * np.arange(space.n) + np.asarray(action, dtype=np.int64)].all())
+    else:
+        offsets = np.concatenate([[0], np.cumsum(space.nvec)[:-1]])
+        allowed = bool(mask[offsets + np.asarray(action, dtype=np.int64)].all())
+    if not allowed:
+        raise InvalidActionReachedEnv(f"invalid action {action!r} reached the env (mask {mask.astype(int).tolist()})")
+
+
+class InvalidActionReachedEnv(AssertionError):
+    """Raised by the test envs when an action their mask rules out reaches them."""
+
+
+class RaiseOnInvalidAction(gym.Wrapper):
+    """
+    Raises :class:`InvalidActionReachedEnv` when an action the env's ``action_masks()`` rules out reaches it (for
+    sb3-contrib's InvalidActionEnv*, which accept any action); counts the primitive steps in ``steps``.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.steps = 0
+
+    def action_masks(self) -> np.ndarray:
+        return np.asarray(self.env.unwrapped.action_masks(), dtype=bool)
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict]:
+        _check_mask_allows(self, action)
+        self.steps += 1
+        return self.env.step(action)
+
+
+class RotatingMaskEnv(gym.Env):
+    """
+    Discrete(3) actions; at primitive step t (0-based) action ``(t // 2) % 3`` is ruled out by ``action_masks()``,
+    so a repeated action becomes invalid within six steps. Observation: ``t % 6`` one-hot. Reward 1 per step;
+    truncation after ``length`` steps. Raises :class:`InvalidActionReachedEnv` on an invalid action.
+
+    :param length: Episode length in primitive steps
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, length: int = 30) -> None:
+        super().__init__()
+        self.action_space = spaces.Discrete(3)
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(6,), dtype=np.float32)
+        self.length = length
+        self.t = 0
+        self.actions: list[int] = []
+
+    def _obs(self) -> np.ndarray:
+        return np.eye(6, dtype=np.float32)[self.t % 6]
+
+    def action_masks(self) -> np.ndarray:
+        mask = np.ones(3, dtype=bool)
+        mask[(self.t // 2) % 3] = False
+        return mask
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.t = 0
+        self.actions = []
+        return self._obs(), {}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        _check_mask_allows(self, action)
+        self.actions.append(int(action))
+        self.t += 1
+        return self._obs(), 1.0, False, self.t >= self.length, {}

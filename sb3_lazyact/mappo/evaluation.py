@@ -11,6 +11,7 @@ from gymnasium import spaces
 from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_lazyact.common.lagrangian import skip_ratio
+from sb3_lazyact.common.masks import is_action_allowed
 from sb3_lazyact.common.validation import check_int_at_least
 from sb3_lazyact.common.wrappers import decode_inner_action
 from sb3_lazyact.mappo.mappo import LazyMAPPO
@@ -88,7 +89,7 @@ def evaluate_lazy_mappo(
             alive = [agent for agent in pool.possible_agents if agent in pool.alive[0]]
             for agent in list(queues):
                 mask = pool.last_masks[0].get(agent)
-                if discrete and mask is not None and not mask[int(queues[agent][0]) - int(action_space.start)]:  # type: ignore[attr-defined]
+                if discrete and mask is not None and not is_action_allowed(mask, queues[agent][0], action_space):
                     decision_steps.append(queues.pop(agent)[2])
             deciders = [agent for agent in alive if agent not in queues]
             if deciders:

@@ -19,6 +19,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_lazyact.common.lagrangian import LagrangianCallback, PIDLagrangianCallback, make_lagrangian_callback
 from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
+from sb3_lazyact.common.masks import is_action_allowed
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
 from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
 from sb3_lazyact.common.validation import (
@@ -551,7 +552,7 @@ class LazyMAPPO(LazyAlgorithmMixin):
         mask = self.env.last_masks[env_idx].get(agent)
         if mask is None or not isinstance(self.env.action_space, spaces.Discrete):
             return False
-        return not bool(mask[int(pending.env_action) - int(self.env.action_space.start)])
+        return not is_action_allowed(mask, pending.env_action, self.env.action_space)
 
     def _finish(self, env_idx: int, agent: str, done: bool, bootstrap: tuple[float, float] | None = None) -> None:
         """Record an agent's pending decision in the buffer and clear its queue."""
