@@ -105,7 +105,8 @@ def test_masks_on_a_box_action_space_are_refused():
 
 def test_action_masker_outside_the_lazy_wrapper_is_refused():
     def make() -> ActionMasker:
-        return ActionMasker(LazyActWrapper(Monitor(RotatingMaskEnv()), max_skip=2, gamma=0.99), lambda env: np.ones(3))
+        inner = Monitor(CountingEnv(action_space=spaces.Discrete(3)))  # masks only from the ActionMasker outside
+        return ActionMasker(LazyActWrapper(inner, max_skip=2, gamma=0.99), lambda env: np.ones(3, dtype=bool))
 
     with pytest.raises(ValueError, match="ActionMasker outside its LazyActWrapper"):
         LazyPPO("MlpPolicy", DummyVecEnv([make]), max_skip=2, gamma=0.99, **SMALL_PPO)
