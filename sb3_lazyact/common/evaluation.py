@@ -46,7 +46,7 @@ def _policy_of(model: BaseAlgorithm | ActorCriticPolicy) -> ActorCriticPolicy:
     policy = model.policy if isinstance(model, BaseAlgorithm) else model
     if not isinstance(policy, (ActorCriticPolicy, MaskableActorCriticPolicy)) and not is_lazy_acting(policy):
         raise TypeError(
-            f"model must be a LazyPPO, PPO or MaskablePPO model (or an actor-critic policy), or a policy with the "
+            f"model must be a LazyPPO or PPO model (or a MaskablePPO, or an actor-critic policy), or a policy with the "
             f"lazy-acting interface ({', '.join(LAZY_ACTING_ATTRIBUTES)}) such as TempoDQN's, got {type(model).__name__}"
         )
     return policy  # type: ignore[return-value]

@@ -864,8 +864,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 raise ValueError(f"{ppo_model} is already a LazyPPO model: load it with LazyPPO.load({str(ppo_model)!r})")
             if policy_class not in _PPO_TO_LAZY_POLICY:
                 raise ValueError(
-                    f"{ppo_model} is not a stable_baselines3 PPO or sb3_contrib MaskablePPO model (its policy is "
-                    f"{_policy_name(data)}); from_ppo converts a model with one of "
+                    f"{ppo_model} is not a stable_baselines3 PPO model (its policy is {_policy_name(data)}), nor an "
+                    "sb3_contrib MaskablePPO one; from_ppo converts a model with one of "
                     f"{[c.__name__ for c in _PPO_TO_LAZY_POLICY]}"
                 )
             algorithm = MaskablePPO if policy_class in _MASKABLE_POLICIES else PPO
