@@ -53,7 +53,9 @@ def sharpen(policy: nn.Module, factor: float = 50.0) -> None:
 
 
 def tiny_lazy(env_id: Any, policy: str = "MlpPolicy", **kwargs: Any) -> LazyPPO:
-    model = LazyPPO(policy, env_id, max_skip=4, n_steps=16, batch_size=16, seed=0, **kwargs)
+    # SB3's orthogonal skip init (initial_no_skip_prob=None): a skip head whose mode varies with the state
+    policy_kwargs = dict(initial_no_skip_prob=None, **kwargs.pop("policy_kwargs", {}))
+    model = LazyPPO(policy, env_id, max_skip=4, n_steps=16, batch_size=16, seed=0, policy_kwargs=policy_kwargs, **kwargs)
     sharpen(model.policy)
     return model
 
@@ -180,7 +182,15 @@ def test_runner_actor_module_and_predict_path_agree(n_envs):
 
 
 def test_quantized_copy_mostly_agrees_with_trained_model():
-    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=4, n_steps=64, batch_size=64, seed=0).learn(2000)
+    model = LazyPPO(
+        "MlpPolicy",
+        "CartPole-v1",
+        max_skip=4,
+        n_steps=64,
+        batch_size=64,
+        seed=0,
+        policy_kwargs=dict(initial_no_skip_prob=None),  # a skip head spread over k
+    ).learn(2000)
     quantized = quantize_acting_policy(model)
     assert isinstance(quantized.skip_net, DynamicQuantizedLinear) and isinstance(quantized.action_net, DynamicQuantizedLinear)
     assert not any(isinstance(m, nn.Linear) for m in quantized.modules())  # every Linear layer is quantised

@@ -12,7 +12,15 @@ from tests.envs import ImageEnv
 @pytest.fixture(scope="module")
 def lazy_model():
     # uniform skip head: skips about K/2 of K/2+1 of the states
-    return LazyPPO("MlpPolicy", "CartPole-v1", max_skip=4, n_steps=32, batch_size=32, seed=0).learn(64)
+    return LazyPPO(
+        "MlpPolicy",
+        "CartPole-v1",
+        max_skip=4,
+        n_steps=32,
+        batch_size=32,
+        seed=0,
+        policy_kwargs=dict(initial_no_skip_prob=None),  # a skip head spread over k
+    ).learn(64)
 
 
 class ForwardCounter:
