@@ -38,6 +38,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "no_skip_start": dict(initial_no_skip_prob=0.99),
     "standardized": dict(standardize_lagrangian_terms=True),
     "standardized_per_rollout": dict(standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=0.5),
+    "pi_standardized": dict(standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=1.0, alpha_kp=1.0),
+    "pi_standardized_band": dict(
+        standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=1.0, alpha_kp=1.0, skip_ratio_tolerance=0.05
+    ),
 }
 
 
@@ -168,10 +172,13 @@ def main() -> None:
         for eps in args.targets:
             for seed in args.seeds:
                 cell = run_cell(task, eps, seed, args.variant, int(BUDGETS[task] * args.budget_scale))
-                default = cell["deployed"][cell["default_rule"]]
+                rules = ", ".join(
+                    f"{rule} {summary['skip_ratio']:.3f} / {summary['normalised']:.2f}"
+                    for rule, summary in [*cell["deployed"].items(), ("sampled", cell["sampled"])]
+                )
                 print(
-                    f"{task} eps {eps} seed {seed}: deployed {default['skip_ratio']:.3f} / {default['normalised']:.2f}, "
-                    f"sampled {cell['sampled']['skip_ratio']:.3f}, alpha {cell['alpha']:.2f} ({cell['train_seconds']:.0f} s)",
+                    f"{task} eps {eps} seed {seed} (default {cell['default_rule']}): {rules}; alpha {cell['alpha']:.2f} "
+                    f"({cell['train_seconds']:.0f} s)",
                     flush=True,
                 )
                 cells.append(cell)

@@ -12,17 +12,31 @@ Extra YAML keys for ``lazy_ppo``: LazyPPO's own arguments (``max_skip``, ``targe
 ``alpha_lr``, ...) and ``pretrained_ppo``: the path of a PPO zip (such as one rl-zoo trained) to start from
 with :meth:`LazyPPO.from_ppo` (also the ``--pretrained-ppo PATH`` flag, which is merged with the command
 line's ``-params``; an explicit ``-params pretrained_ppo:...`` wins).
+
+``-optimize`` for ``lazy_ppo`` scores a trial by :func:`constrained_objective` of the deployed policy
+(:func:`sb3_lazyact.evaluate_lazy_policy` on the raw env), not by its return alone; see
+:class:`LazyTrialEvalCallback`. ``lazy_mappo`` has no ``-optimize`` (refused with an error).
 """
 
+import copy
 import inspect
+import os
 import sys
 from copy import deepcopy
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from sb3_lazyact.common.evaluation import evaluate_lazy_policy
 from sb3_lazyact.ppo import LazyPPO
 
 LAZY_ALGOS = ("lazy_ppo",)
+LAZY_WRAPPER = "sb3_lazyact.common.wrappers.LazyActWrapper"
+# -optimize: a deployed skip ratio this far under the target still counts as meeting it (evaluation noise)
+SKIP_RATIO_TOLERANCE = 0.03
+# -optimize: subtracted (times 1 + shortfall) from a trial that misses the target; larger than any return gap
+CONSTRAINT_PENALTY = 1e9
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
 # rl-zoo's own keys (consumed by its ExperimentManager, not passed to the model)
 ZOO_KEYS = {
@@ -100,7 +114,7 @@ def lazy_hyperparams(hyperparams: dict[str, Any], config_name: str = "the config
     frame_stack = hyperparams.pop("frame_stack", None)
     if frame_stack:
         wrappers.append({"sb3_lazyact.common.env_util.stack_frames_last_axis": {"n_stack": frame_stack}})
-    wrappers.append({"sb3_lazyact.common.wrappers.LazyActWrapper": {"max_skip": max_skip, "gamma": gamma}})
+    wrappers.append({LAZY_WRAPPER: {"max_skip": max_skip, "gamma": gamma}})
     hyperparams["env_wrapper"] = wrappers
     return hyperparams
 
@@ -133,6 +147,109 @@ def sample_lazy_ppo_params(trial: Any, n_actions: int, n_envs: int, additional_a
     return params
 
 
+def constrained_objective(
+    mean_reward: float, skip_ratio: float, target_skip_ratio: float, tolerance: float = SKIP_RATIO_TOLERANCE
+) -> float:
+    """
+    The value ``-optimize`` maximises for a lazy algorithm: lexicographic in (constraint met, return). A trial whose
+    deployed skip ratio reaches ``target_skip_ratio - tolerance`` is worth its return; one that falls short by
+    ``shortfall = target_skip_ratio - tolerance - skip_ratio > 0`` is worth
+    ``mean_reward - CONSTRAINT_PENALTY * (1 + shortfall)``, which ranks it below every trial that meets the target
+    (for returns less than ``CONSTRAINT_PENALTY`` apart) and, among the trials that miss it, ranks the closer ones
+    first.
+
+    :param mean_reward: Mean undiscounted episode return of the deployed policy (primitive rewards)
+    :param skip_ratio: Its skip ratio (fraction of primitive steps without an inference)
+    :param target_skip_ratio: eps, the model's ``target_skip_ratio``
+    :param tolerance: How far under eps still counts as meeting it
+    :return: The trial's objective
+    """
+    shortfall = target_skip_ratio - tolerance - skip_ratio
+    if shortfall <= 0:
+        return float(mean_reward)
+    return float(mean_reward - CONSTRAINT_PENALTY * (1.0 + shortfall))
+
+
+def _lazy_trial_eval_callback() -> type:
+    from rl_zoo3.callbacks import TrialEvalCallback
+    from stable_baselines3.common.vec_env import sync_envs_normalization
+
+    class LazyTrialEvalCallback(TrialEvalCallback):
+        """
+        rl-zoo's Optuna evaluation callback for a lazy model: each evaluation runs the deployed policy with
+        :func:`sb3_lazyact.evaluate_lazy_policy` on the raw (not LazyAct-wrapped) ``eval_env`` (deterministic unless
+        rl-zoo samples, as on Atari) and reports :func:`constrained_objective` of its return and skip ratio against the
+        model's ``target_skip_ratio`` to Optuna (for pruning) and as ``last_mean_reward`` (rl-zoo's trial value).
+        The trial's user attributes ``mean_reward``, ``skip_ratio``, ``target_skip_ratio`` and ``constraint_met``
+        hold the latest evaluation's numbers.
+
+        Evaluations happen every ``eval_freq * n_envs`` primitive steps (rl-zoo's ``n_timesteps / n_evaluations``):
+        rl-zoo's count of callback calls would be decisions here, and a policy that skips would be evaluated fewer
+        times, or never. With a ``log_path``, ``evaluations.npz`` gets ``skip_ratios`` and ``objectives`` beside
+        SB3's keys; the best model (by objective) is saved under ``best_model_save_path``.
+
+        Same arguments as rl-zoo's ``TrialEvalCallback``; ``eval_env`` must be the raw env.
+        """
+
+        def _init_callback(self) -> None:
+            super()._init_callback()
+            self.evaluations_skip_ratios: list[float] = []
+            self.evaluations_objectives: list[float] = []
+            self.next_evaluation = self.eval_freq * self.training_env.num_envs
+
+        def _on_step(self) -> bool:
+            if self.eval_freq <= 0 or self.num_timesteps < self.next_evaluation:
+                return True
+            interval = self.eval_freq * self.training_env.num_envs
+            self.next_evaluation = (self.num_timesteps // interval + 1) * interval
+            if self.model.get_vec_normalize_env() is not None:
+                sync_envs_normalization(self.training_env, self.eval_env)
+            result = evaluate_lazy_policy(
+                self.model,
+                self.eval_env,
+                n_eval_episodes=self.n_eval_episodes,
+                deterministic=self.deterministic,
+                count_flops=False,
+                return_episode_rewards=True,
+            )
+            target = float(self.model.target_skip_ratio)
+            objective = constrained_objective(result["mean_reward"], result["skip_ratio"], target)
+            self.last_mean_reward = objective
+            for key, value in (
+                ("mean_reward", result["mean_reward"]),
+                ("skip_ratio", result["skip_ratio"]),
+                ("target_skip_ratio", target),
+                ("constraint_met", result["skip_ratio"] >= target - SKIP_RATIO_TOLERANCE),
+            ):
+                self.trial.set_user_attr(key, value)
+                self.logger.record(f"eval/{key}", float(value))
+            self.logger.record("eval/objective", objective)
+            if self.log_path is not None:
+                self.evaluations_timesteps.append(self.num_timesteps)
+                self.evaluations_results.append(result["episode_rewards"])
+                self.evaluations_length.append(result["episode_lengths"])
+                self.evaluations_skip_ratios.append(result["skip_ratio"])
+                self.evaluations_objectives.append(objective)
+                np.savez(
+                    self.log_path,
+                    timesteps=self.evaluations_timesteps,
+                    results=self.evaluations_results,
+                    ep_lengths=self.evaluations_length,
+                    skip_ratios=self.evaluations_skip_ratios,
+                    objectives=self.evaluations_objectives,
+                )
+            if objective > self.best_mean_reward:
+                self.best_mean_reward = objective
+                if self.best_model_save_path is not None:
+                    self.model.save(os.path.join(self.best_model_save_path, "best_model"))
+            self.eval_idx += 1
+            self.trial.report(objective, self.eval_idx)
+            self.is_pruned = self.trial.should_prune()
+            return not self.is_pruned
+
+    return LazyTrialEvalCallback
+
+
 def register() -> None:
     """Add the lazy algorithms to rl-zoo's tables (idempotent)."""
     import rl_zoo3.exp_manager
@@ -154,12 +271,41 @@ def _lazy_experiment_manager() -> type:
     from rl_zoo3.exp_manager import ExperimentManager
 
     class LazyExperimentManager(ExperimentManager):
-        """rl-zoo's ExperimentManager, building LazyAct environments for the lazy algorithms."""
+        """
+        rl-zoo's ExperimentManager, building LazyAct environments for the lazy algorithms. With ``-optimize``, a
+        trial's evaluation env is the raw env (the LazyActWrapper left out) and rl-zoo's objective evaluates with
+        :class:`LazyTrialEvalCallback`, so a trial is scored by :func:`constrained_objective`.
+        """
 
         def _preprocess_hyperparams(self, hyperparams: dict[str, Any]):  # type: ignore[no-untyped-def]
             if self.algo in LAZY_ALGOS:
+                from rl_zoo3.utils import get_wrapper_class
+
                 hyperparams = lazy_hyperparams(hyperparams, config_name=str(self.config))
+                raw_wrappers = [w for w in hyperparams["env_wrapper"] if not (isinstance(w, dict) and LAZY_WRAPPER in w)]
+                self.raw_env_wrapper = get_wrapper_class({"env_wrapper": raw_wrappers or None})
             return super()._preprocess_hyperparams(hyperparams)
+
+        def create_envs(self, n_envs: int, eval_env: bool = False, no_log: bool = False):  # type: ignore[no-untyped-def]
+            if not (eval_env and self.optimize_hyperparameters and self.algo in LAZY_ALGOS):
+                return super().create_envs(n_envs, eval_env=eval_env, no_log=no_log)
+            # a shallow copy with the raw wrappers: Optuna's n_jobs threads share this manager
+            raw = copy.copy(self)
+            raw.env_wrapper = self.raw_env_wrapper
+            return ExperimentManager.create_envs(raw, n_envs, eval_env=True, no_log=no_log)
+
+        def hyperparameters_optimization(self) -> None:
+            if self.algo not in LAZY_ALGOS:
+                return super().hyperparameters_optimization()
+            import rl_zoo3.exp_manager
+
+            # rl-zoo's objective builds its evaluation callback from this module global
+            original = rl_zoo3.exp_manager.TrialEvalCallback
+            rl_zoo3.exp_manager.TrialEvalCallback = _lazy_trial_eval_callback()  # type: ignore[misc]
+            try:
+                return super().hyperparameters_optimization()
+            finally:
+                rl_zoo3.exp_manager.TrialEvalCallback = original  # type: ignore[misc]
 
     return LazyExperimentManager
 
@@ -277,6 +423,11 @@ def train_lazy_mappo(argv: list[str]) -> Path:
     parser.add_argument("-params", "--hyperparams", nargs="+", action=StoreDict, default={})
     parser.add_argument("--num-threads", type=int, default=-1)
     parser.add_argument("--verbose", type=int, default=1)
+    if {"-optimize", "--optimize-hyperparameters"} & set(argv):
+        raise SystemExit(
+            "-optimize is not supported for --algo lazy_mappo: rl-zoo's Optuna loop builds single-agent envs. "
+            "Tune lazy_ppo with -optimize, or set LazyMAPPO's hyperparameters with -params / -conf"
+        )
     args = parser.parse_args(argv)
     if args.num_threads > 0:
         th.set_num_threads(args.num_threads)

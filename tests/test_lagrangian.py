@@ -113,3 +113,39 @@ def test_lazy_ppo_passes_alpha_per_rollout_to_its_multiplier(pid):
     assert model.lagrangian_callback.per_rollout is True
     assert isinstance(model.lagrangian_callback, PIDLagrangianCallback) == pid
     assert LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, **gains).lagrangian_callback.per_rollout is False
+
+
+def test_band_constraint_error_and_negative_alpha():
+    callback = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=1.0, tolerance=0.05)
+    assert callback.constraint_error(0.4) == pytest.approx(0.1)
+    assert callback.constraint_error(0.52) == 0.0  # inside [0.5, 0.55]
+    assert callback.constraint_error(0.75) == pytest.approx(-0.2)
+    callback.update_alpha(0.75)
+    assert callback.alpha == pytest.approx(-0.2)  # above the band: skipping costs reward
+    callback.update_alpha(0.53)
+    assert callback.alpha == pytest.approx(-0.2)  # inside it: alpha holds
+    callback.update_alpha(0.3)
+    assert callback.alpha == pytest.approx(0.0)
+    # without a tolerance, the paper's one-sided rule (alpha >= 0)
+    one_sided = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=1.0)
+    one_sided.update_alpha(0.75)
+    assert one_sided.alpha == 0.0
+    # target 0 is unconstrained, with or without a tolerance
+    unconstrained = LagrangianCallback(target_skip_ratio=0.0, alpha_lr=1.0, tolerance=0.05)
+    unconstrained.update_alpha(0.8)
+    assert unconstrained.alpha == 0.0
+
+
+def test_band_in_the_pid_variant_and_the_loss():
+    import torch as th
+
+    from sb3_lazyact.common.lagrangian import PIDLagrangianCallback
+    from sb3_lazyact.common.losses import lagrangian_advantage
+
+    pid = PIDLagrangianCallback(target_skip_ratio=0.5, kp=1.0, ki=0.5, tolerance=0.05)
+    pid.update_alpha(0.75)
+    assert pid.alpha == pytest.approx(-0.2 - 0.1)
+    reward, cost = th.tensor([1.0, -1.0]), th.tensor([2.0, 0.0])
+    th.testing.assert_close(lagrangian_advantage(reward, cost, -0.5), (reward + 0.5 * cost) / 1.5)
+    with pytest.raises(ValueError, match="skip_ratio_tolerance"):
+        LagrangianCallback(target_skip_ratio=0.5, tolerance=-0.1)

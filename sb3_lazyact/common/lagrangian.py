@@ -68,7 +68,19 @@ class LagrangianCallback(BaseCallback):
     :param alpha_lr: eta, the step size of the multiplier (per rollout at unit error, see ``per_rollout``)
     :param update_interval: Gradient steps between two adjustments (the paper: 100)
     :param initial_alpha: Starting value of alpha
+    ``tolerance`` makes the constraint a band, ``eps <= SR <= eps + tolerance``: the error is then
+    ``eps - SR`` below the band, ``eps + tolerance - SR`` above it and 0 inside it, and alpha may become negative
+    (a negative alpha makes skipping cost reward, so a policy whose reward pushes it past the band is held at its
+    upper edge; the Lagrangian advantage divides by ``1 + |alpha|``). Without it (None) the constraint is
+    one-sided and alpha stays at or above 0, as in the paper; at target 0 there is no band either (training is
+    unconstrained).
+
+    :param target_skip_ratio: eps, the skip ratio to reach at least
+    :param alpha_lr: eta, the step size of the multiplier (per rollout at unit error, see ``per_rollout``)
+    :param update_interval: Gradient steps between two adjustments (the paper: 100)
+    :param initial_alpha: Starting value of alpha
     :param per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout
+    :param tolerance: Width of the band above the target the skip ratio is held in (None: no upper edge)
     :param verbose: Verbosity level
     """
 
@@ -79,6 +91,7 @@ class LagrangianCallback(BaseCallback):
         update_interval: int = 100,
         initial_alpha: float = 0.0,
         per_rollout: bool = False,
+        tolerance: float | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
@@ -97,6 +110,9 @@ class LagrangianCallback(BaseCallback):
         self.update_interval = int(update_interval)
         self.alpha = float(initial_alpha)
         self.per_rollout = bool(per_rollout)
+        if tolerance is not None:
+            tolerance = check_non_negative_float("skip_ratio_tolerance", tolerance, "the width of the band above the target")
+        self.tolerance = tolerance
         # Gradient steps seen at the previous check and those of the last train() (G)
         self.previous_gradient_steps = 0
         self.rollout_gradient_steps = 0
@@ -125,6 +141,26 @@ class LagrangianCallback(BaseCallback):
             return 0.0
         return (self.window_steps - self.window_decisions) / self.window_steps
 
+    def constraint_error(self, measured_skip_ratio: float) -> float:
+        """
+        :param measured_skip_ratio: SR
+        :return: ``eps - SR`` without a tolerance; with one, the distance to the band ``[eps, eps + tolerance]``
+            (positive below it, negative above it, 0 inside it)
+        """
+        if not self.has_band or measured_skip_ratio < self.target_skip_ratio:
+            return self.target_skip_ratio - measured_skip_ratio
+        return min(0.0, self.target_skip_ratio + self.tolerance - measured_skip_ratio)
+
+    @property
+    def has_band(self) -> bool:
+        """Whether the constraint is a band: a tolerance is set and the target is above 0 (target 0 is unconstrained)."""
+        return self.tolerance is not None and self.target_skip_ratio > 0.0
+
+    @property
+    def alpha_floor(self) -> float:
+        """The lowest alpha: 0 for the one-sided constraint, none (``-inf``) for a band."""
+        return -float("inf") if self.has_band else 0.0
+
     def update_alpha(self, measured_skip_ratio: float, scale: float = 1.0) -> float:
         """
         One application of the update rule.
@@ -133,7 +169,7 @@ class LagrangianCallback(BaseCallback):
         :param scale: Factor of the step size (see ``per_rollout``)
         :return: The new alpha
         """
-        self.alpha = max(0.0, self.alpha + self.alpha_lr * scale * (self.target_skip_ratio - measured_skip_ratio))
+        self.alpha = max(self.alpha_floor, self.alpha + self.alpha_lr * scale * self.constraint_error(measured_skip_ratio))
         return self.alpha
 
     @property
@@ -189,7 +225,9 @@ class LagrangianCallback(BaseCallback):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # Models saved before per_rollout existed adjusted alpha by alpha_lr per adjustment
-        self.__dict__.update({"per_rollout": False, "previous_gradient_steps": 0, "rollout_gradient_steps": 0})
+        self.__dict__.update(
+            {"per_rollout": False, "previous_gradient_steps": 0, "rollout_gradient_steps": 0, "tolerance": None}
+        )
         self.__dict__.update(state)
         self.locals = {}
         self.globals = {}
@@ -213,6 +251,7 @@ class PIDLagrangianCallback(LagrangianCallback):
     :param update_interval: Gradient steps between two adjustments
     :param initial_alpha: Starting value of the integral term (and so of alpha)
     :param per_rollout: Scale the integral gain as :class:`LagrangianCallback` scales ``alpha_lr``
+    :param tolerance: Hold the skip ratio in ``[eps, eps + tolerance]`` (see :class:`LagrangianCallback`)
     :param verbose: Verbosity level
     """
 
@@ -225,6 +264,7 @@ class PIDLagrangianCallback(LagrangianCallback):
         update_interval: int = 100,
         initial_alpha: float = 0.0,
         per_rollout: bool = False,
+        tolerance: float | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(
@@ -233,6 +273,7 @@ class PIDLagrangianCallback(LagrangianCallback):
             update_interval=update_interval,
             initial_alpha=initial_alpha,
             per_rollout=per_rollout,
+            tolerance=tolerance,
             verbose=verbose,
         )
         for name, value in (("kp", kp), ("kd", kd)):
@@ -250,11 +291,11 @@ class PIDLagrangianCallback(LagrangianCallback):
         :param scale: Factor of the integral gain (see ``per_rollout``)
         :return: The new alpha
         """
-        error = self.target_skip_ratio - measured_skip_ratio
-        self.integral = max(0.0, self.integral + self.alpha_lr * scale * error)
+        error = self.constraint_error(measured_skip_ratio)
+        self.integral = max(self.alpha_floor, self.integral + self.alpha_lr * scale * error)
         derivative = 0.0 if self.previous_error is None else max(0.0, error - self.previous_error)
         self.previous_error = error
-        self.alpha = max(0.0, self.kp * error + self.integral + self.kd * derivative)
+        self.alpha = max(self.alpha_floor, self.kp * error + self.integral + self.kd * derivative)
         return self.alpha
 
 
@@ -267,6 +308,7 @@ def make_lagrangian_callback(
     alpha_kp: float = 0.0,
     alpha_kd: float = 0.0,
     per_rollout: bool = False,
+    tolerance: float | None = None,
 ) -> LagrangianCallback:
     """
     Build the multiplier an algorithm uses from its constructor arguments: a :class:`PIDLagrangianCallback`
@@ -281,6 +323,7 @@ def make_lagrangian_callback(
     :param alpha_kd: Derivative gain of the PID variant
     :param per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout (see
         :class:`LagrangianCallback`)
+    :param tolerance: Width of the band above the target (see :class:`LagrangianCallback`; None: one-sided)
     :return: The callback
     """
     target_skip_ratio = check_target_skip_ratio(target_skip_ratio, max_skip)
@@ -295,6 +338,7 @@ def make_lagrangian_callback(
             update_interval=update_interval,
             initial_alpha=initial_alpha,
             per_rollout=per_rollout,
+            tolerance=tolerance,
         )
     return LagrangianCallback(
         target_skip_ratio=target_skip_ratio,
@@ -302,4 +346,5 @@ def make_lagrangian_callback(
         update_interval=update_interval,
         initial_alpha=initial_alpha,
         per_rollout=per_rollout,
+        tolerance=tolerance,
     )

@@ -20,7 +20,8 @@ def lagrangian_advantage(
     reward_advantages: th.Tensor, cost_advantages: th.Tensor, alpha: float, standardize_terms: bool = False
 ) -> th.Tensor:
     """
-    ``(A_R - alpha * A_C) / (1 + alpha)``: the Lagrangian advantage, scaled to keep its size while alpha moves.
+    ``(A_R - alpha * A_C) / (1 + |alpha|)``: the Lagrangian advantage, scaled to keep its size while alpha moves
+    (alpha is negative only under a band constraint, see :class:`sb3_lazyact.LagrangianCallback`).
 
     With ``standardize_terms`` each advantage is standardised over the batch first, so that alpha weighs the
     constraint against the reward in the same units on every task: ``alpha = 1`` gives both the same weight,
@@ -35,7 +36,7 @@ def lagrangian_advantage(
     """
     if standardize_terms:
         reward_advantages, cost_advantages = standardize(reward_advantages), standardize(cost_advantages)
-    return (reward_advantages - alpha * cost_advantages) / (1.0 + alpha)
+    return (reward_advantages - alpha * cost_advantages) / (1.0 + abs(alpha))
 
 
 def clipped_surrogate_loss(

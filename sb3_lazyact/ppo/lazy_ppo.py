@@ -162,6 +162,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param alpha_per_rollout: Scale each adjustment by ``alpha_update_interval / G`` (G the gradient steps of a
         rollout), so that alpha moves ``alpha_lr * (eps - SR)`` per rollout whatever the batch settings (see
         :class:`sb3_lazyact.LagrangianCallback`)
+    :param skip_ratio_tolerance: Hold the skip ratio in ``[eps, eps + skip_ratio_tolerance]``: above the band alpha
+        goes negative and skipping costs reward (None: the one-sided constraint ``SR >= eps``)
     :param cost_type: ``"ratio"``: cost per decision ``1 - (1 - eps) * n`` (zero on average exactly at the
         target, neutral to episode length); ``"constant"``: 1 per decision (the authors' form)
     :param cost_horizon: ``"discounted"``: the cost critic sums future decision costs with ``gamma^n``, like the
@@ -210,6 +212,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         alpha_kp: float = 0.0,
         alpha_kd: float = 0.0,
         alpha_per_rollout: bool = False,
+        skip_ratio_tolerance: float | None = None,
         cost_type: str = "ratio",
         cost_horizon: str = "myopic",
         lagrangian_callback: LagrangianCallback | None = None,
@@ -273,6 +276,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 alpha_kp=alpha_kp,
                 alpha_kd=alpha_kd,
                 per_rollout=alpha_per_rollout,
+                tolerance=skip_ratio_tolerance,
             )
         elif not isinstance(lagrangian_callback, LagrangianCallback):
             raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
