@@ -7,7 +7,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_lazyact import LazyPPO, evaluate_lazy_policy
+from sb3_lazyact import LazyPPO, evaluate_lazy_policy, make_lazy_vec_env
 from sb3_lazyact.common.policies import default_skip_initialisation, skip_ratio_bias
 
 
@@ -105,3 +105,19 @@ def test_evaluation_applies_the_models_observation_normalisation():
     before = normalizer.obs_rms.count
     evaluate_lazy_policy(ppo, make_vec_env("CartPole-v1", n_envs=1, seed=5), n_eval_episodes=1, count_flops=False)
     assert normalizer.obs_rms.count == before
+
+
+def test_converted_batch_never_exceeds_the_converted_rollout():
+    # rl-zoo's CartPole PPO: 8 envs x 32 steps in one mini-batch of 256; at eps 0.8: 8 x 6 decisions, batch 48
+    ppo = PPO("MlpPolicy", make_vec_env("CartPole-v1", n_envs=8), n_steps=32, batch_size=256, seed=0)
+    lazy = LazyPPO.from_ppo(ppo, "CartPole-v1", max_skip=9, target_skip_ratio=0.8)
+    assert (lazy.n_steps, lazy.batch_size) == (6, 6)  # one env given as an id
+    lazy_env = make_lazy_vec_env("CartPole-v1", n_envs=8, max_skip=9, gamma=ppo.gamma)
+    lazy = LazyPPO.from_ppo(ppo, lazy_env, max_skip=9, target_skip_ratio=0.8)
+    assert (lazy.n_steps, lazy.batch_size) == (6, 48)
+    lazy = LazyPPO.from_ppo(ppo, "CartPole-v1", max_skip=9, target_skip_ratio=0.8, batch_size=4)
+    assert lazy.batch_size == 4
+    # the constructor's defaults: SB3 PPO's 2048 / 64 converted
+    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=9, target_skip_ratio=0.5)
+    assert (model.n_steps, model.batch_size) == (1024, 32)
+    assert (LazyPPO("MlpPolicy", "CartPole-v1").n_steps, LazyPPO("MlpPolicy", "CartPole-v1").batch_size) == (2048, 64)

@@ -286,6 +286,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             SB3_PPO_N_STEPS, SB3_PPO_BATCH_SIZE, lagrangian_callback.target_skip_ratio
         )
         n_steps = default_n_steps if n_steps is None else n_steps
+        batch_size_is_default = batch_size is None
         batch_size = default_batch_size if batch_size is None else batch_size
         # As in SB3's PPO: advantage normalisation needs two samples per mini-batch
         if normalize_advantage:
@@ -303,6 +304,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
         if env is not None and _init_setup_model:
             env = self.make_lazy_env(env, self.max_skip, gamma)
+            if batch_size_is_default:
+                batch_size = min(batch_size, max(2, n_steps * env.num_envs))
         if isinstance(policy, str) or (isinstance(policy, type) and issubclass(policy, LazyActorCriticPolicy)):
             policy_kwargs = default_skip_initialisation(policy_kwargs, lagrangian_callback.target_skip_ratio)
 
@@ -950,9 +953,13 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if initial_skip_ratio is not None:
             policy_kwargs["initial_skip_ratio"] = initial_skip_ratio
         policy_kwargs.setdefault("ortho_init", ppo_policy.ortho_init)
+        env = cls.make_lazy_env(env, max_skip, inherited["gamma"])
+        if "batch_size" not in kwargs:
+            # the converted mini-batch never exceeds the converted rollout (rounding could make it)
+            inherited["batch_size"] = min(inherited["batch_size"], max(2, inherited["n_steps"] * env.num_envs))
         ppo_normalizer = ppo_model.get_vec_normalize_env()
         if ppo_normalizer is not None and ppo_normalizer.norm_obs:
-            env = _carry_observation_statistics(ppo_normalizer, cls.make_lazy_env(env, max_skip, inherited["gamma"]))
+            env = _carry_observation_statistics(ppo_normalizer, env)
         model = cls(
             policy_name,
             env,  # type: ignore[arg-type]
