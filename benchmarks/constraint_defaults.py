@@ -39,6 +39,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "standardized": dict(standardize_lagrangian_terms=True),
     "standardized_per_rollout": dict(standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=0.5),
     "pi_standardized": dict(standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=1.0, alpha_kp=1.0),
+    "pi_standardized_band_slow": dict(
+        standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=0.2, alpha_kp=0.5, skip_ratio_tolerance=0.05
+    ),
     "pi_standardized_band": dict(
         standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=1.0, alpha_kp=1.0, skip_ratio_tolerance=0.05
     ),
@@ -179,6 +182,13 @@ def main() -> None:
                 print(
                     f"{task} eps {eps} seed {seed} (default {cell['default_rule']}): {rules}; alpha {cell['alpha']:.2f} "
                     f"({cell['train_seconds']:.0f} s)",
+                    flush=True,
+                )
+                points = cell["trace"]
+                every = max(1, len(points) // 10)
+                print(
+                    "  trace (steps, rollout skip ratio, alpha): "
+                    + " ".join(f"({step}, {ratio:.2f}, {alpha:.2f})" for step, ratio, alpha in points[every - 1 :: every]),
                     flush=True,
                 )
                 cells.append(cell)

@@ -19,9 +19,11 @@ line's ``-params``; an explicit ``-params pretrained_ppo:...`` wins).
 """
 
 import copy
+import functools
 import inspect
 import os
 import sys
+from collections.abc import Callable
 from copy import deepcopy
 from pathlib import Path
 from typing import Any
@@ -164,54 +166,72 @@ def constrained_objective(
     :param tolerance: How far under eps still counts as meeting it
     :return: The trial's objective
     """
-    shortfall = target_skip_ratio - tolerance - skip_ratio
-    if shortfall <= 0:
+    if skip_ratio >= target_skip_ratio - tolerance:
         return float(mean_reward)
+    shortfall = target_skip_ratio - tolerance - skip_ratio
     return float(mean_reward - CONSTRAINT_PENALTY * (1.0 + shortfall))
 
 
 def _lazy_trial_eval_callback() -> type:
     from rl_zoo3.callbacks import TrialEvalCallback
-    from stable_baselines3.common.vec_env import sync_envs_normalization
+    from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
 
     class LazyTrialEvalCallback(TrialEvalCallback):
         """
         rl-zoo's Optuna evaluation callback for a lazy model: each evaluation runs the deployed policy with
-        :func:`sb3_lazyact.evaluate_lazy_policy` on the raw (not LazyAct-wrapped) ``eval_env`` (deterministic unless
-        rl-zoo samples, as on Atari) and reports :func:`constrained_objective` of its return and skip ratio against the
-        model's ``target_skip_ratio`` to Optuna (for pruning) and as ``last_mean_reward`` (rl-zoo's trial value).
-        The trial's user attributes ``mean_reward``, ``skip_ratio``, ``target_skip_ratio`` and ``constraint_met``
-        hold the latest evaluation's numbers.
+        :func:`sb3_lazyact.evaluate_lazy_policy` on a raw (not LazyAct-wrapped) env from ``make_raw_eval_env``
+        (deterministic unless rl-zoo samples, as on Atari) and reports :func:`constrained_objective` of its return and
+        skip ratio against the model's ``target_skip_ratio`` to Optuna (for pruning) and as ``last_mean_reward``
+        (rl-zoo's trial value). The trial's user attributes ``mean_reward``, ``skip_ratio``, ``target_skip_ratio`` and
+        ``constraint_met`` hold the latest evaluation's numbers.
 
-        Evaluations happen every ``eval_freq * n_envs`` primitive steps (rl-zoo's ``n_timesteps / n_evaluations``):
-        rl-zoo's count of callback calls would be decisions here, and a policy that skips would be evaluated fewer
-        times, or never. With a ``log_path``, ``evaluations.npz`` gets ``skip_ratios`` and ``objectives`` beside
+        Evaluations happen every ``eval_freq * n_envs`` primitive steps (rl-zoo's ``n_timesteps / n_evaluations``),
+        ``n_evaluations`` times at most: rl-zoo's count of callback calls would be decisions here, and a policy that
+        skips would be evaluated fewer times, or never; a last rollout that runs past the budget is not evaluated
+        again and again. With a ``log_path``, ``evaluations.npz`` gets ``skip_ratios`` and ``objectives`` beside
         SB3's keys; the best model (by objective) is saved under ``best_model_save_path``.
 
-        Same arguments as rl-zoo's ``TrialEvalCallback``; ``eval_env`` must be the raw env.
+        :param args: rl-zoo's ``TrialEvalCallback`` arguments; its ``eval_env`` (LazyAct-wrapped, as LazyPPO requires
+            of an ``EvalCallback``) is not used
+        :param make_raw_eval_env: Returns a new raw evaluation VecEnv (closed after each evaluation)
+        :param n_evaluations: The most evaluations to run (None: no limit)
+        :param kwargs: rl-zoo's ``TrialEvalCallback`` keyword arguments
         """
+
+        def __init__(
+            self, *args: Any, make_raw_eval_env: Callable[[], VecEnv], n_evaluations: int | None = None, **kwargs: Any
+        ) -> None:
+            super().__init__(*args, **kwargs)
+            self.make_raw_eval_env = make_raw_eval_env
+            self.n_evaluations = n_evaluations
+            self.evaluations_skip_ratios: list[float] = []
+            self.evaluations_objectives: list[float] = []
+            self.next_evaluation = 0
 
         def _init_callback(self) -> None:
             super()._init_callback()
-            self.evaluations_skip_ratios: list[float] = []
-            self.evaluations_objectives: list[float] = []
             self.next_evaluation = self.eval_freq * self.training_env.num_envs
 
         def _on_step(self) -> bool:
-            if self.eval_freq <= 0 or self.num_timesteps < self.next_evaluation:
+            done = self.n_evaluations is not None and self.eval_idx >= self.n_evaluations
+            if self.eval_freq <= 0 or done or self.num_timesteps < self.next_evaluation:
                 return True
             interval = self.eval_freq * self.training_env.num_envs
             self.next_evaluation = (self.num_timesteps // interval + 1) * interval
-            if self.model.get_vec_normalize_env() is not None:
-                sync_envs_normalization(self.training_env, self.eval_env)
-            result = evaluate_lazy_policy(
-                self.model,
-                self.eval_env,
-                n_eval_episodes=self.n_eval_episodes,
-                deterministic=self.deterministic,
-                count_flops=False,
-                return_episode_rewards=True,
-            )
+            raw_env = self.make_raw_eval_env()
+            try:
+                if self.model.get_vec_normalize_env() is not None:
+                    sync_envs_normalization(self.training_env, raw_env)
+                result = evaluate_lazy_policy(
+                    self.model,
+                    raw_env,
+                    n_eval_episodes=self.n_eval_episodes,
+                    deterministic=self.deterministic,
+                    count_flops=False,
+                    return_episode_rewards=True,
+                )
+            finally:
+                raw_env.close()
             target = float(self.model.target_skip_ratio)
             objective = constrained_objective(result["mean_reward"], result["skip_ratio"], target)
             self.last_mean_reward = objective
@@ -272,9 +292,9 @@ def _lazy_experiment_manager() -> type:
 
     class LazyExperimentManager(ExperimentManager):
         """
-        rl-zoo's ExperimentManager, building LazyAct environments for the lazy algorithms. With ``-optimize``, a
-        trial's evaluation env is the raw env (the LazyActWrapper left out) and rl-zoo's objective evaluates with
-        :class:`LazyTrialEvalCallback`, so a trial is scored by :func:`constrained_objective`.
+        rl-zoo's ExperimentManager, building LazyAct environments for the lazy algorithms. With ``-optimize``,
+        rl-zoo's objective evaluates with :class:`LazyTrialEvalCallback` on raw envs (the LazyActWrapper left out),
+        so a trial is scored by :func:`constrained_objective`.
         """
 
         def _preprocess_hyperparams(self, hyperparams: dict[str, Any]):  # type: ignore[no-untyped-def]
@@ -286,13 +306,15 @@ def _lazy_experiment_manager() -> type:
                 self.raw_env_wrapper = get_wrapper_class({"env_wrapper": raw_wrappers or None})
             return super()._preprocess_hyperparams(hyperparams)
 
-        def create_envs(self, n_envs: int, eval_env: bool = False, no_log: bool = False):  # type: ignore[no-untyped-def]
-            if not (eval_env and self.optimize_hyperparameters and self.algo in LAZY_ALGOS):
-                return super().create_envs(n_envs, eval_env=eval_env, no_log=no_log)
+        def create_raw_eval_env(self) -> Any:
+            """
+            :return: A new evaluation VecEnv as rl-zoo builds it (``n_eval_envs``, its wrappers and normalisation)
+                without the LazyActWrapper, for :func:`sb3_lazyact.evaluate_lazy_policy`
+            """
             # a shallow copy with the raw wrappers: Optuna's n_jobs threads share this manager
             raw = copy.copy(self)
             raw.env_wrapper = self.raw_env_wrapper
-            return ExperimentManager.create_envs(raw, n_envs, eval_env=True, no_log=no_log)
+            return raw.create_envs(self.n_eval_envs, eval_env=True)
 
         def hyperparameters_optimization(self) -> None:
             if self.algo not in LAZY_ALGOS:
@@ -301,7 +323,9 @@ def _lazy_experiment_manager() -> type:
 
             # rl-zoo's objective builds its evaluation callback from this module global
             original = rl_zoo3.exp_manager.TrialEvalCallback
-            rl_zoo3.exp_manager.TrialEvalCallback = _lazy_trial_eval_callback()  # type: ignore[misc]
+            rl_zoo3.exp_manager.TrialEvalCallback = functools.partial(  # type: ignore[misc]
+                _lazy_trial_eval_callback(), make_raw_eval_env=self.create_raw_eval_env, n_evaluations=self.n_evaluations
+            )
             try:
                 return super().hyperparameters_optimization()
             finally:

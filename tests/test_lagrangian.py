@@ -149,3 +149,25 @@ def test_band_in_the_pid_variant_and_the_loss():
     th.testing.assert_close(lagrangian_advantage(reward, cost, -0.5), (reward + 0.5 * cost) / 1.5)
     with pytest.raises(ValueError, match="skip_ratio_tolerance"):
         LagrangianCallback(target_skip_ratio=0.5, tolerance=-0.1)
+
+
+def test_deployed_measure_reads_the_deployed_skip_lengths():
+    import torch as th
+
+    from sb3_lazyact import LazyPPO
+
+    callback = LagrangianCallback(target_skip_ratio=0.5, measure="deployed")
+    callback.locals = {"deployed_skips": np.array([0, 3]), "infos": [{"lazyact": {"steps": 1}}, {"lazyact": {"steps": 1}}]}
+    callback._on_step()
+    assert (callback.window_decisions, callback.window_steps) == (2, 5)  # 3 / 5 skipped by the deployed policy
+    sampled = LagrangianCallback(target_skip_ratio=0.5)
+    sampled.locals = callback.locals
+    sampled._on_step()
+    assert (sampled.window_decisions, sampled.window_steps) == (2, 2)
+    with pytest.raises(ValueError, match=r"alpha_measure must be one of \('sampled', 'deployed'\), got 'mode'"):
+        LagrangianCallback(target_skip_ratio=0.5, measure="mode")
+    # in LazyPPO: the maximum-entropy start at 0.8 has its mode at k = 0, so the deployed ratio starts at 0
+    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=9, target_skip_ratio=0.8, alpha_measure="deployed", n_steps=32)
+    th.manual_seed(0)
+    model.learn(32)
+    assert model.lagrangian_callback.window_steps == model.lagrangian_callback.window_decisions > 0

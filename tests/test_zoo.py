@@ -1,3 +1,4 @@
+import pickle
 import subprocess
 import sys
 
@@ -7,7 +8,7 @@ import pytest
 pytest.importorskip("rl_zoo3")
 
 from sb3_lazyact import LazyPPO
-from sb3_lazyact.zoo import lazy_hyperparams
+from sb3_lazyact.zoo import CONSTRAINT_PENALTY, SKIP_RATIO_TOLERANCE, constrained_objective, lazy_hyperparams
 
 TINY = ["-n", "1500", "--seed", "0", "--num-threads", "1", "--eval-freq", "-1", "-params", "n_envs:2", "n_steps:32"]
 
@@ -43,14 +44,47 @@ def test_enjoy_runs_without_a_screen(trained):
     assert "Mean reward" in result.stdout or "Episode Reward" in result.stdout
 
 
-def test_two_trial_optimisation(tmp_path):
+def test_constrained_objective_ranks_a_trial_under_the_target_below_one_at_it():
+    at_target = constrained_objective(10.0, skip_ratio=0.8, target_skip_ratio=0.8)
+    within_tolerance = constrained_objective(10.0, skip_ratio=0.8 - SKIP_RATIO_TOLERANCE, target_skip_ratio=0.8)
+    assert at_target == within_tolerance == 10.0
+    # a higher return does not make up for a missed target, and the trials that miss it rank by how far
+    just_under = constrained_objective(500.0, skip_ratio=0.76, target_skip_ratio=0.8)
+    far_under = constrained_objective(500.0, skip_ratio=0.0, target_skip_ratio=0.8)
+    assert far_under < just_under < at_target
+    assert just_under == pytest.approx(500.0 - CONSTRAINT_PENALTY * 1.01)
+    assert constrained_objective(-1e5, 0.9, 0.8) > constrained_objective(1e5, 0.76, 0.8)
+    assert constrained_objective(3.0, 0.0, 0.0) == 3.0  # eps = 0: nothing to meet
+
+
+def test_two_trial_optimisation_scores_trials_by_the_constrained_objective(tmp_path):
+    # the skip head starts at P(k = 0) = 0.99, so after 1000 steps the deployed policy skips (nearly) nothing and
+    # misses the 0.8 target: each trial must be scored below CONSTRAINT_PENALTY, not by its return
     result = zoo(
         "train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(tmp_path), "-n", "1000", "--seed", "0",
         "--num-threads", "1", "-optimize", "--n-trials", "2", "--n-jobs", "1", "--sampler", "random",
         "--pruner", "none", "--n-evaluations", "1", "--eval-episodes", "2",
+        "-params", "policy_kwargs:dict(initial_no_skip_prob=0.99)",
     )  # fmt: skip
     assert "Number of finished trials:  2" in result.stdout
-    assert "alpha_lr" in result.stdout and "target_skip_ratio" not in result.stdout.split("Best trial")[-1]
+    (report,) = (tmp_path / "lazy_ppo").glob("report_*.pkl")
+    with open(report, "rb") as file:
+        study = pickle.load(file)
+    assert len(study.trials) == 2
+    for trial in study.trials:
+        assert "alpha_lr" in trial.params and "target_skip_ratio" not in trial.params
+        attrs = trial.user_attrs
+        assert attrs["target_skip_ratio"] == 0.8 and 0.0 <= attrs["skip_ratio"] < 0.77 and not attrs["constraint_met"]
+        assert attrs["mean_reward"] > 0
+        assert trial.value == constrained_objective(attrs["mean_reward"], attrs["skip_ratio"], 0.8)
+        assert trial.value < -CONSTRAINT_PENALTY
+        # one report (--n-evaluations 1, though the rollout runs past the budget), by the same rule, to the pruner
+        assert trial.intermediate_values == {1: trial.value}
+
+
+def test_lazy_mappo_refuses_optimize(tmp_path):
+    result = zoo("train", "--algo", "lazy_mappo", "--env", "simple_spread_v3", "-f", str(tmp_path), "-optimize", check=False)
+    assert result.returncode != 0 and "-optimize is not supported for --algo lazy_mappo" in result.stderr
 
 
 def test_fine_tune_from_an_rl_zoo_ppo(tmp_path):
@@ -62,7 +96,8 @@ def test_fine_tune_from_an_rl_zoo_ppo(tmp_path):
     ppo_zip = tmp_path / "ppo" / "CartPole-v1_1" / "CartPole-v1.zip"
     zoo("train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(tmp_path), *TINY, "--pretrained-ppo", str(ppo_zip))
     model = LazyPPO.load(tmp_path / "lazy_ppo" / "CartPole-v1_1" / "CartPole-v1.zip")
-    assert model.trainable == "heads" and model.policy.initial_no_skip_prob is not None
+    # from_ppo's skip-head start (at the target by default), not SB3's orthogonal init
+    assert model.trainable == "heads" and (model.policy.initial_no_skip_prob, model.policy.initial_skip_ratio) != (None, None)
 
 
 def test_unknown_algo_and_env(tmp_path):

@@ -44,6 +44,9 @@ def check_target_skip_ratio(target_skip_ratio: Any, max_skip: int) -> float:
     return float(target_skip_ratio)
 
 
+SKIP_RATIO_MEASURES = ("sampled", "deployed")
+
+
 class LagrangianCallback(BaseCallback):
     """
     Dual ascent on the multiplier alpha of the constraint ``skip_ratio >= target_skip_ratio``:
@@ -81,6 +84,11 @@ class LagrangianCallback(BaseCallback):
     :param initial_alpha: Starting value of alpha
     :param per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout
     :param tolerance: Width of the band above the target the skip ratio is held in (None: no upper edge)
+    :param measure: Which skip ratio SR is: ``"sampled"``, that of the skip lengths the training policy drew
+        (the primitive steps its decisions ran); ``"deployed"``, that of the skip lengths the deployed policy
+        (``predict(deterministic=True)``, the policy's ``deterministic_skip`` rule) would have taken at the same
+        decision states, read from the algorithm's ``deployed_skips`` (LazyPPO's rollout collection provides them;
+        an algorithm that does not falls back to the sampled ratio)
     :param verbose: Verbosity level
     """
 
@@ -92,6 +100,7 @@ class LagrangianCallback(BaseCallback):
         initial_alpha: float = 0.0,
         per_rollout: bool = False,
         tolerance: float | None = None,
+        measure: str = "sampled",
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
@@ -113,6 +122,9 @@ class LagrangianCallback(BaseCallback):
         if tolerance is not None:
             tolerance = check_non_negative_float("skip_ratio_tolerance", tolerance, "the width of the band above the target")
         self.tolerance = tolerance
+        if measure not in SKIP_RATIO_MEASURES:
+            raise ValueError(f"alpha_measure must be one of {SKIP_RATIO_MEASURES}, got {measure!r}")
+        self.measure = measure
         # Gradient steps seen at the previous check and those of the last train() (G)
         self.previous_gradient_steps = 0
         self.rollout_gradient_steps = 0
@@ -207,6 +219,11 @@ class LagrangianCallback(BaseCallback):
         return True
 
     def _on_step(self) -> bool:
+        deployed_skips = self.locals.get("deployed_skips")
+        if self.measure == "deployed" and deployed_skips is not None:
+            # a decision that would skip k states spans k + 1 of them
+            self.record(np.asarray(deployed_skips, dtype=np.int64).reshape(-1) + 1)
+            return True
         infos = self.locals.get("infos", [])
         self.record([info[LAZYACT_INFO_KEY]["steps"] for info in infos if LAZYACT_INFO_KEY in info])
         return True
@@ -226,7 +243,13 @@ class LagrangianCallback(BaseCallback):
     def __setstate__(self, state: dict[str, Any]) -> None:
         # Models saved before per_rollout existed adjusted alpha by alpha_lr per adjustment
         self.__dict__.update(
-            {"per_rollout": False, "previous_gradient_steps": 0, "rollout_gradient_steps": 0, "tolerance": None}
+            {
+                "per_rollout": False,
+                "previous_gradient_steps": 0,
+                "rollout_gradient_steps": 0,
+                "tolerance": None,
+                "measure": "sampled",
+            }
         )
         self.__dict__.update(state)
         self.locals = {}
@@ -252,6 +275,7 @@ class PIDLagrangianCallback(LagrangianCallback):
     :param initial_alpha: Starting value of the integral term (and so of alpha)
     :param per_rollout: Scale the integral gain as :class:`LagrangianCallback` scales ``alpha_lr``
     :param tolerance: Hold the skip ratio in ``[eps, eps + tolerance]`` (see :class:`LagrangianCallback`)
+    :param measure: ``"sampled"`` or ``"deployed"`` skip ratio (see :class:`LagrangianCallback`)
     :param verbose: Verbosity level
     """
 
@@ -265,6 +289,7 @@ class PIDLagrangianCallback(LagrangianCallback):
         initial_alpha: float = 0.0,
         per_rollout: bool = False,
         tolerance: float | None = None,
+        measure: str = "sampled",
         verbose: int = 0,
     ) -> None:
         super().__init__(
@@ -274,6 +299,7 @@ class PIDLagrangianCallback(LagrangianCallback):
             initial_alpha=initial_alpha,
             per_rollout=per_rollout,
             tolerance=tolerance,
+            measure=measure,
             verbose=verbose,
         )
         for name, value in (("kp", kp), ("kd", kd)):
@@ -309,6 +335,7 @@ def make_lagrangian_callback(
     alpha_kd: float = 0.0,
     per_rollout: bool = False,
     tolerance: float | None = None,
+    measure: str = "sampled",
 ) -> LagrangianCallback:
     """
     Build the multiplier an algorithm uses from its constructor arguments: a :class:`PIDLagrangianCallback`
@@ -324,6 +351,7 @@ def make_lagrangian_callback(
     :param per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout (see
         :class:`LagrangianCallback`)
     :param tolerance: Width of the band above the target (see :class:`LagrangianCallback`; None: one-sided)
+    :param measure: ``"sampled"`` or ``"deployed"`` skip ratio (see :class:`LagrangianCallback`)
     :return: The callback
     """
     target_skip_ratio = check_target_skip_ratio(target_skip_ratio, max_skip)
@@ -339,6 +367,7 @@ def make_lagrangian_callback(
             initial_alpha=initial_alpha,
             per_rollout=per_rollout,
             tolerance=tolerance,
+            measure=measure,
         )
     return LagrangianCallback(
         target_skip_ratio=target_skip_ratio,
@@ -347,4 +376,5 @@ def make_lagrangian_callback(
         initial_alpha=initial_alpha,
         per_rollout=per_rollout,
         tolerance=tolerance,
+        measure=measure,
     )

@@ -20,6 +20,7 @@ from sb3_lazyact.common.distributions import (
     DETERMINISTIC_SKIP_RULES,
     MaskedSkipActionDistribution,
     SkipActionDistribution,
+    deterministic_skip_length,
     make_inner_distribution,
     split_composite_space,
 )
@@ -305,11 +306,30 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
             :mod:`sb3_lazyact.common.masks`); the skip length is not masked. None: no masking
         :return: flat actions ``[k, *a]``, reward values, cost values, ``log pi_k(k | s)``, ``log pi_a(a | s, k)``
         """
+        return self.forward_with_deployed_skip(obs, deterministic, action_masks)[:5]  # type: ignore[return-value]
+
+    def forward_with_deployed_skip(
+        self, obs: PyTorchObs, deterministic: bool = False, action_masks: Any = None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """
+        :meth:`forward`, plus the skip length the deployed policy (``deterministic=True``, the policy's
+        ``deterministic_skip`` rule) would take at each state, from the same forward pass.
+
+        :return: The outputs of :meth:`forward` and the deployed skip lengths (int64, shape ``(batch,)``)
+        """
         latent_pi, latent_vf = self._latents(obs)
         distribution = self._distribution_from_latent(latent_pi, action_masks)
         actions = distribution.get_actions(deterministic=deterministic)
         skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
-        return actions, self.value_net(latent_vf), self.cost_value_net(latent_vf), skip_log_prob, action_log_prob
+        deployed_skips = deterministic_skip_length(distribution.skip_distribution.distribution.logits, self.deterministic_skip)
+        return (
+            actions,
+            self.value_net(latent_vf),
+            self.cost_value_net(latent_vf),
+            skip_log_prob,
+            action_log_prob,
+            deployed_skips,
+        )
 
     def evaluate_actions(  # type: ignore[override]
         self, obs: PyTorchObs, actions: th.Tensor, action_masks: Any = None

@@ -164,6 +164,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         :class:`sb3_lazyact.LagrangianCallback`)
     :param skip_ratio_tolerance: Hold the skip ratio in ``[eps, eps + skip_ratio_tolerance]``: above the band alpha
         goes negative and skipping costs reward (None: the one-sided constraint ``SR >= eps``)
+    :param alpha_measure: The skip ratio the multiplier acts on: ``"sampled"`` (the training policy's) or
+        ``"deployed"`` (that of the deterministic policy's skip lengths at the same decision states)
     :param cost_type: ``"ratio"``: cost per decision ``1 - (1 - eps) * n`` (zero on average exactly at the
         target, neutral to episode length); ``"constant"``: 1 per decision (the authors' form)
     :param cost_horizon: ``"discounted"``: the cost critic sums future decision costs with ``gamma^n``, like the
@@ -213,6 +215,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         alpha_kd: float = 0.0,
         alpha_per_rollout: bool = False,
         skip_ratio_tolerance: float | None = None,
+        alpha_measure: str = "sampled",
         cost_type: str = "ratio",
         cost_horizon: str = "myopic",
         lagrangian_callback: LagrangianCallback | None = None,
@@ -277,6 +280,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 alpha_kd=alpha_kd,
                 per_rollout=alpha_per_rollout,
                 tolerance=skip_ratio_tolerance,
+                measure=alpha_measure,
             )
         elif not isinstance(lagrangian_callback, LagrangianCallback):
             raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
@@ -549,8 +553,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
                 if use_masking:
                     action_masks = get_action_masks(env)
-                actions, values, cost_values, skip_log_probs, action_log_probs = self.policy(
-                    obs_tensor, action_masks=action_masks
+                # deployed_skips (what predict(deterministic=True) would skip here) is read by the multiplier
+                # when it measures the deployed skip ratio
+                actions, values, cost_values, skip_log_probs, action_log_probs, deployed_skips = (
+                    self.policy.forward_with_deployed_skip(obs_tensor, action_masks=action_masks)
                 )
                 log_probs = skip_log_probs + action_log_probs
             actions = actions.cpu().numpy()
