@@ -31,19 +31,20 @@ BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 150_000, "LunarLander-v3": 200_
 EVAL_EPISODES = 10
 BAND_BELOW, BAND_ABOVE = 0.03, 0.10
 SKIP_RULES = ("mode", "mean", "sample")
-# Candidate defaults under measurement (overrides of from_ppo's arguments)
+# Named sets of overrides: "defaults" is the package's defaults; "previous_defaults" those before the constraint
+# issue (P(k = 0) = 0.99 start, raw advantages, one-sided dual ascent of 0.05 per 100 gradient steps on the sampled
+# skip ratio, the mode of pi_k deployed)
 VARIANTS: dict[str, dict[str, Any]] = {
     "defaults": {},
-    # the skip head's start before it moved to the target
-    "no_skip_start": dict(initial_no_skip_prob=0.99),
-    "standardized": dict(standardize_lagrangian_terms=True),
-    "standardized_per_rollout": dict(standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=0.5),
-    "pi_standardized": dict(standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=1.0, alpha_kp=1.0),
-    "pi_standardized_band_slow": dict(
-        standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=0.2, alpha_kp=0.5, skip_ratio_tolerance=0.05
-    ),
-    "pi_standardized_band": dict(
-        standardize_lagrangian_terms=True, alpha_per_rollout=True, alpha_lr=1.0, alpha_kp=1.0, skip_ratio_tolerance=0.05
+    "previous_defaults": dict(
+        initial_no_skip_prob=0.99,
+        standardize_lagrangian_terms=False,
+        alpha_lr=0.05,
+        alpha_kp=0.0,
+        alpha_per_rollout=False,
+        skip_ratio_tolerance=None,
+        alpha_measure="sampled",
+        policy_kwargs=dict(deterministic_skip="mode"),
     ),
 }
 

@@ -159,7 +159,7 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         initial_no_skip_prob: float | None = None,
         initial_skip_ratio: float | None = None,
         condition_action_on_skip: bool = True,
-        deterministic_skip: str = "mode",
+        deterministic_skip: str = "mean",
     ) -> None:
         if deterministic_skip not in DETERMINISTIC_SKIP_RULES:
             raise ValueError(f"deterministic_skip must be one of {DETERMINISTIC_SKIP_RULES}, got {deterministic_skip!r}")

@@ -142,6 +142,14 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
     Paper: Zhang, Chen, Deng, Feng, "LazyAct", PLoS ONE 20(2): e0318778 (2025).
 
+    The default multiplier is meant to need no tuning per task (every setting below is in units that do not depend
+    on the task or the batch settings): the skip head starts at the target (the maximum-entropy ``pi_k`` whose skip
+    ratio is eps), the reward and cost advantages are standardised before alpha weighs them, and alpha is a PI
+    controller (``alpha_kp`` 0.5, integral gain ``alpha_lr`` 0.5 per rollout) on the skip ratio of the deployed
+    policy's skip lengths (``alpha_measure="deployed"``, the rounded expected skip length, ``deterministic_skip="mean"``)
+    that holds it in ``[eps, eps + 0.05]`` (``skip_ratio_tolerance``). The README's constraint section gives the
+    measurements behind these choices and where they fall short.
+
     Units: ``total_timesteps`` (``learn``) and ``num_timesteps`` count primitive environment steps, as in
     plain PPO. ``n_steps`` counts *decisions* per env per rollout (each decision spans 1 to
     ``max_skip + 1`` primitive steps). ``_num_decisions`` counts decisions (network inferences).
@@ -153,7 +161,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param max_skip: K, the largest skip length
     :param target_skip_ratio: eps, the skip ratio to reach at least, in ``[0, K / (K + 1))``. 0 makes
         training unconstrained (alpha stays 0).
-    :param alpha_lr: eta, the step size of the multiplier
+    :param alpha_lr: eta, the step size (integral gain) of the multiplier: per rollout at unit error with
+        ``alpha_per_rollout``, else per adjustment
     :param alpha_update_interval: Gradient steps between two multiplier adjustments (the paper: 100)
     :param initial_alpha: Starting value of alpha
     :param alpha_kp: Proportional gain; with ``alpha_kp`` or ``alpha_kd`` > 0 the multiplier is a PID Lagrangian
@@ -208,14 +217,14 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         env: GymEnv | str,
         max_skip: int = 9,
         target_skip_ratio: float = 0.0,
-        alpha_lr: float = 0.05,
+        alpha_lr: float = 0.5,
         alpha_update_interval: int = 100,
         initial_alpha: float = 0.0,
-        alpha_kp: float = 0.0,
+        alpha_kp: float = 0.5,
         alpha_kd: float = 0.0,
-        alpha_per_rollout: bool = False,
-        skip_ratio_tolerance: float | None = None,
-        alpha_measure: str = "sampled",
+        alpha_per_rollout: bool = True,
+        skip_ratio_tolerance: float | None = 0.05,
+        alpha_measure: str = "deployed",
         cost_type: str = "ratio",
         cost_horizon: str = "myopic",
         lagrangian_callback: LagrangianCallback | None = None,
@@ -236,7 +245,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         target_kl: float | None = None,
         trainable: str = "all",
         factored_policy_loss: bool = True,
-        standardize_lagrangian_terms: bool = False,
+        standardize_lagrangian_terms: bool = True,
         skip_lr_scale: float = 1.0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -836,6 +845,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             env whose ``max_skip``, ``gamma`` or spaces differ from the saved model's
         """
         data = read_model_data(path, device=device, custom_objects=custom_objects)
+        custom_objects = {**legacy_settings(data), **(custom_objects or {})}
         if "max_skip" not in data or "lagrangian_callback" not in data:
             raise ValueError(
                 f"{path} is not a LazyPPO model (it has no max_skip; its policy is {_policy_name(data)}). To start "
@@ -988,6 +998,28 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         copy_ppo_weights(ppo_policy, model.policy)
         model._apply_trainable()
         return model
+
+
+# Settings whose default changed, with the value a model saved before they existed was trained with
+LEGACY_SETTINGS: dict[str, Any] = {"standardize_lagrangian_terms": False}
+LEGACY_POLICY_SETTINGS: dict[str, Any] = {"deterministic_skip": "mode"}
+
+
+def legacy_settings(data: dict[str, Any]) -> dict[str, Any]:
+    """
+    The settings a saved model lacks because it was saved before they existed, with the values it was trained
+    with (not today's defaults), so that loading it does not silently change how it trains or acts.
+
+    :param data: The ``data`` part of a LazyPPO zip
+    :return: Entries for ``custom_objects`` (top-level attributes, and ``policy_kwargs`` completed)
+    """
+    settings = {name: value for name, value in LEGACY_SETTINGS.items() if name not in data}
+    policy_kwargs = data.get("policy_kwargs")
+    if isinstance(policy_kwargs, dict):
+        missing = {name: value for name, value in LEGACY_POLICY_SETTINGS.items() if name not in policy_kwargs}
+        if missing:
+            settings["policy_kwargs"] = {**policy_kwargs, **missing}
+    return settings
 
 
 def read_model_data(
