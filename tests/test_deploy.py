@@ -54,7 +54,8 @@ def sharpen(policy: nn.Module, factor: float = 50.0) -> None:
 
 def tiny_lazy(env_id: Any, policy: str = "MlpPolicy", **kwargs: Any) -> LazyPPO:
     # SB3's orthogonal skip init (initial_no_skip_prob=None): a skip head whose mode varies with the state
-    policy_kwargs = dict(initial_no_skip_prob=None, **kwargs.pop("policy_kwargs", {}))
+    # and the mode rule, so that the skip lengths of a batch differ (see test_deterministic_skip for the other rules)
+    policy_kwargs = dict(initial_no_skip_prob=None, deterministic_skip="mode", **kwargs.pop("policy_kwargs", {}))
     model = LazyPPO(policy, env_id, max_skip=4, n_steps=16, batch_size=16, seed=0, policy_kwargs=policy_kwargs, **kwargs)
     sharpen(model.policy)
     return model
@@ -189,7 +190,7 @@ def test_quantized_copy_mostly_agrees_with_trained_model():
         n_steps=64,
         batch_size=64,
         seed=0,
-        policy_kwargs=dict(initial_no_skip_prob=None),  # a skip head spread over k
+        policy_kwargs=dict(initial_no_skip_prob=None, deterministic_skip="mode"),  # a skip head spread over k
     ).learn(2000)
     quantized = quantize_acting_policy(model)
     assert isinstance(quantized.skip_net, DynamicQuantizedLinear) and isinstance(quantized.action_net, DynamicQuantizedLinear)

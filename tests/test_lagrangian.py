@@ -108,11 +108,12 @@ def test_lazy_ppo_passes_alpha_per_rollout_to_its_multiplier(pid):
     from sb3_lazyact import LazyPPO
     from sb3_lazyact.common.lagrangian import PIDLagrangianCallback
 
-    gains = dict(alpha_kp=1.0) if pid else {}
-    model = LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, alpha_per_rollout=True, **gains)
-    assert model.lagrangian_callback.per_rollout is True
+    gains = dict(alpha_kp=1.0) if pid else dict(alpha_kp=0.0)
+    model = LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, **gains)
+    assert model.lagrangian_callback.per_rollout is True  # the default
     assert isinstance(model.lagrangian_callback, PIDLagrangianCallback) == pid
-    assert LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, **gains).lagrangian_callback.per_rollout is False
+    model = LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, alpha_per_rollout=False, **gains)
+    assert model.lagrangian_callback.per_rollout is False
 
 
 def test_band_constraint_error_and_negative_alpha():
@@ -166,8 +167,18 @@ def test_deployed_measure_reads_the_deployed_skip_lengths():
     assert (sampled.window_decisions, sampled.window_steps) == (2, 2)
     with pytest.raises(ValueError, match=r"alpha_measure must be one of \('sampled', 'deployed'\), got 'mode'"):
         LagrangianCallback(target_skip_ratio=0.5, measure="mode")
-    # in LazyPPO: the maximum-entropy start at 0.8 has its mode at k = 0, so the deployed ratio starts at 0
-    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=9, target_skip_ratio=0.8, alpha_measure="deployed", n_steps=32)
-    th.manual_seed(0)
-    model.learn(32)
-    assert model.lagrangian_callback.window_steps == model.lagrangian_callback.window_decisions > 0
+    # in LazyPPO (the default measure): the maximum-entropy start at 0.8 has E[k] = 4, so the deployed policy
+    # ("mean" rule) skips 4 of 5 states; with the mode rule its mode is k = 0 and it skips none
+    for rule, steps_per_decision in (("mean", 5), ("mode", 1)):
+        model = LazyPPO(
+            "MlpPolicy",
+            "CartPole-v1",
+            max_skip=9,
+            target_skip_ratio=0.8,
+            n_steps=32,
+            policy_kwargs=dict(deterministic_skip=rule),
+        )
+        th.manual_seed(0)
+        model.learn(32)
+        callback = model.lagrangian_callback
+        assert callback.window_decisions > 0 and callback.window_steps == steps_per_decision * callback.window_decisions
