@@ -45,7 +45,14 @@ FINETUNE_KWARGS: dict[str, Any] = dict(
     ent_coef=0.01,
     trainable="all",
     initial_no_skip_prob=0.98,
-    policy_kwargs=dict(condition_action_on_skip=True),
+    # the multiplier and deployment rule this recipe was measured with (LazyPPO's defaults before the constraint
+    # issue): raw advantages, one-sided dual ascent per 100 gradient steps on the sampled skip ratio, mode of pi_k
+    standardize_lagrangian_terms=False,
+    alpha_kp=0.0,
+    alpha_per_rollout=False,
+    skip_ratio_tolerance=None,
+    alpha_measure="sampled",
+    policy_kwargs=dict(condition_action_on_skip=True, deterministic_skip="mode"),
 )
 
 

@@ -17,10 +17,6 @@ CartPole-v1:
   clip_range: 0.2
   max_skip: 9
   target_skip_ratio: 0.8
-  alpha_lr: 0.5
-  alpha_update_interval: 100
-  skip_ent_coef: 0.01
-  skip_lr_scale: 5.0
 
 Acrobot-v1:
   n_envs: 16
@@ -34,9 +30,6 @@ Acrobot-v1:
   ent_coef: 0.0
   max_skip: 9
   target_skip_ratio: 0.8
-  alpha_lr: 0.5
-  alpha_update_interval: 100
-  skip_lr_scale: 5.0
 
 LunarLander-v3:
   n_envs: 16
@@ -50,9 +43,6 @@ LunarLander-v3:
   ent_coef: 0.01
   max_skip: 9
   target_skip_ratio: 0.8
-  alpha_lr: 0.5
-  alpha_update_interval: 100
-  skip_lr_scale: 5.0
 
 MinAtar/Breakout-v1:
   n_envs: 8
@@ -68,9 +58,6 @@ MinAtar/Breakout-v1:
   vf_coef: 0.5
   max_skip: 9
   target_skip_ratio: 0.8
-  alpha_lr: 0.5
-  alpha_update_interval: 100
-  skip_lr_scale: 5.0
 
 # The paper's six Atari games (Alien, BankHeist, BeamRider, Breakout, Pong, Riverraid) use this entry,
 # e.g. --env BreakoutNoFrameskip-v4. AtariWrapper and the 4-frame stack run per primitive step inside
@@ -91,6 +78,3 @@ atari:
   ent_coef: 0.01
   max_skip: 9
   target_skip_ratio: 0.8
-  alpha_lr: 0.5
-  alpha_update_interval: 100
-  skip_lr_scale: 5.0
