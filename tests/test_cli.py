@@ -14,7 +14,10 @@ ENV_ID = "CartPole-v1"
 @pytest.fixture(scope="module")
 def saved_models(tmp_path_factory):
     folder = tmp_path_factory.mktemp("models")
-    lazy = LazyPPO("MlpPolicy", ENV_ID, max_skip=4, n_steps=32, batch_size=32, seed=0).learn(300)
+    # SB3's orthogonal skip init: a model that skips from the start (the default starts without skipping at eps 0)
+    lazy = LazyPPO(
+        "MlpPolicy", ENV_ID, max_skip=4, n_steps=32, batch_size=32, seed=0, policy_kwargs=dict(initial_no_skip_prob=None)
+    ).learn(300)
     ppo = PPO("MlpPolicy", ENV_ID, n_steps=64, batch_size=64, seed=0).learn(300)
     lazy.save(folder / "lazy.zip")
     ppo.save(folder / "ppo.zip")

@@ -134,7 +134,17 @@ def test_alpha_stays_zero_when_unconstrained():
 
 
 def test_save_load_keeps_predictions_alpha_and_counters(tmp_path):
-    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=4, target_skip_ratio=0.75, alpha_update_interval=2, seed=0, **SMALL)
+    # starting below the target (P(k = 0) = 0.99), so that alpha has risen by the time the model is saved
+    model = LazyPPO(
+        "MlpPolicy",
+        "CartPole-v1",
+        max_skip=4,
+        target_skip_ratio=0.75,
+        alpha_update_interval=2,
+        seed=0,
+        policy_kwargs=dict(initial_no_skip_prob=0.99),
+        **SMALL,
+    )
     model.learn(600)
     assert model.alpha > 0
     model.save(tmp_path / "lazy.zip")

@@ -77,12 +77,15 @@ def evaluate_lazy_mappo(
     episode_rewards: list[float] = []
     episode_lengths: list[int] = []
     decision_steps: list[int] = []
+    forced_decisions = 0
+    used_masks = False
     decision_grids: list[np.ndarray] = []
     inferences = forward_calls = agent_steps = 0
     inference_seconds = 0.0
     for episode in range(n_eval_episodes):
         pool.reset(0, seed=None if seed is None else seed + episode)
         queues: dict[str, tuple[Any, int, int]] = {}  # agent -> (env action, remaining steps, steps so far)
+        used_masks = used_masks or any(mask is not None for mask in pool.last_masks[0].values())
         total_reward, length = 0.0, 0
         grid_columns: list[np.ndarray] = []
         while pool.alive[0]:
@@ -91,6 +94,7 @@ def evaluate_lazy_mappo(
                 mask = pool.last_masks[0].get(agent)
                 if discrete and mask is not None and not is_action_allowed(mask, queues[agent][0], action_space):
                     decision_steps.append(queues.pop(agent)[2])
+                    forced_decisions += 1
             deciders = [agent for agent in alive if agent not in queues]
             if deciders:
                 indices = [pool.agent_index[agent] for agent in deciders]
@@ -152,6 +156,9 @@ def evaluate_lazy_mappo(
         "torch_threads": th.get_num_threads(),
         "quantized": False,
         "acting_path": "actor",
+        # as for single-agent models: repeats cut by an agent's action mask, and whether the env had masks
+        "forced_decisions": forced_decisions,
+        "action_masks": used_masks,
     }
     if return_decision_grids:
         result["decision_grids"] = decision_grids
