@@ -67,10 +67,6 @@ class LagrangianCallback(BaseCallback):
     configuration with G gradient steps per rollout (6 adjustments per rollout with 8 envs x 512 decisions
     and 10 epochs of 64, one per 5 rollouts with 8 x 16 decisions and 20 epochs of 128).
 
-    :param target_skip_ratio: eps, the skip ratio to reach at least
-    :param alpha_lr: eta, the step size of the multiplier (per rollout at unit error, see ``per_rollout``)
-    :param update_interval: Gradient steps between two adjustments (the paper: 100)
-    :param initial_alpha: Starting value of alpha
     ``tolerance`` makes the constraint a band, ``eps <= SR <= eps + tolerance``: the error is then
     ``eps - SR`` below the band, ``eps + tolerance - SR`` above it and 0 inside it, and alpha may become negative
     (a negative alpha makes skipping cost reward, so a policy whose reward pushes it past the band is held at its

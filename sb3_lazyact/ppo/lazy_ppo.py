@@ -101,6 +101,19 @@ def decisions_at_target(primitive_steps: int, batch_size: int, target_skip_ratio
     return max(1, round(primitive_steps * decision_fraction)), max(2, round(batch_size * decision_fraction))
 
 
+def rollout_batch_size(batch_size: int, n_steps: int, n_envs: int) -> int:
+    """
+    A converted mini-batch capped at the rollout it is drawn from (rounding in :func:`decisions_at_target` could
+    make it larger: CartPole's 256 of 8 envs x 32 steps becomes 51 of 8 x 6 decisions at eps 0.8).
+
+    :param batch_size: Converted mini-batch size (decisions)
+    :param n_steps: Decisions per env per rollout
+    :param n_envs: Envs
+    :return: ``min(batch_size, max(2, n_steps * n_envs))``
+    """
+    return min(batch_size, max(2, n_steps * n_envs))
+
+
 _PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
     ActorCriticPolicy: "MlpPolicy",
     ActorCriticCnnPolicy: "CnnPolicy",
@@ -318,7 +331,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if env is not None and _init_setup_model:
             env = self.make_lazy_env(env, self.max_skip, gamma)
             if batch_size_is_default:
-                batch_size = min(batch_size, max(2, n_steps * env.num_envs))
+                batch_size = rollout_batch_size(batch_size, n_steps, env.num_envs)
         if isinstance(policy, str) or (isinstance(policy, type) and issubclass(policy, LazyActorCriticPolicy)):
             policy_kwargs = default_skip_initialisation(policy_kwargs, lagrangian_callback.target_skip_ratio)
 
@@ -971,8 +984,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         policy_kwargs.setdefault("ortho_init", ppo_policy.ortho_init)
         env = cls.make_lazy_env(env, max_skip, inherited["gamma"])
         if "batch_size" not in kwargs:
-            # the converted mini-batch never exceeds the converted rollout (rounding could make it)
-            inherited["batch_size"] = min(inherited["batch_size"], max(2, inherited["n_steps"] * env.num_envs))
+            inherited["batch_size"] = rollout_batch_size(inherited["batch_size"], inherited["n_steps"], env.num_envs)
         ppo_normalizer = ppo_model.get_vec_normalize_env()
         if ppo_normalizer is not None and ppo_normalizer.norm_obs:
             env = _carry_observation_statistics(ppo_normalizer, env)
