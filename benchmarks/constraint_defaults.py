@@ -32,13 +32,14 @@ EVAL_EPISODES = 10
 BAND_BELOW, BAND_ABOVE = 0.03, 0.10
 SKIP_RULES = ("mode", "mean", "sample")
 # Named sets of overrides: "defaults" is the package's defaults; "previous_defaults" those before the constraint
-# issue (P(k = 0) = 0.99 start, raw advantages, one-sided dual ascent of 0.05 per 100 gradient steps on the sampled
-# skip ratio, the mode of pi_k deployed)
+# issue (heads only, P(k = 0) = 0.99 start, raw advantages, one-sided dual ascent of 0.05 per 100 gradient steps on
+# the sampled skip ratio, the mode of pi_k deployed)
 VARIANTS: dict[str, dict[str, Any]] = {
     "defaults": {},
     "previous_defaults": dict(
+        trainable="heads",
         initial_no_skip_prob=0.99,
-        standardize_lagrangian_terms=False,
+        lagrangian_scale="none",
         alpha_lr=0.05,
         alpha_kp=0.0,
         alpha_per_rollout=False,

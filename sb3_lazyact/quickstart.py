@@ -47,7 +47,7 @@ FINETUNE_KWARGS: dict[str, Any] = dict(
     initial_no_skip_prob=0.98,
     # the multiplier and deployment rule this recipe was measured with (LazyPPO's defaults before the constraint
     # issue): raw advantages, one-sided dual ascent per 100 gradient steps on the sampled skip ratio, mode of pi_k
-    standardize_lagrangian_terms=False,
+    lagrangian_scale="none",
     alpha_kp=0.0,
     alpha_per_rollout=False,
     skip_ratio_tolerance=None,

@@ -325,7 +325,7 @@ def test_zoo_train_from_a_pretrained_ppo_keeps_the_users_params(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     run = tmp_path / "lazy_ppo" / "CartPole-v1_1"
     model = LazyPPO.load(run / "CartPole-v1.zip")
-    assert model.n_envs == 2 and model.n_steps == 16 and model.trainable == "heads"
+    assert model.n_envs == 2 and model.n_steps == 16 and model.trainable == "all"
     args = yaml.unsafe_load((run / "CartPole-v1" / "args.yml").read_text())
     assert dict(args["hyperparams"]) == {
         "n_envs": 2,

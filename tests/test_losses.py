@@ -27,16 +27,33 @@ def test_clipped_surrogate_loss_sums_its_terms_and_clips():
     assert clip_fractions == [0.5, 0.0]
 
 
-def test_standardized_lagrangian_advantage_does_not_depend_on_the_reward_scale():
+@pytest.mark.parametrize("scale", ["reward", "both"])
+def test_scaled_lagrangian_advantage_does_not_depend_on_the_reward_scale(scale):
     reward = th.tensor([1.0, -2.0, 0.5, 3.0])
-    cost = th.tensor([0.1, 0.3, -0.2, -0.4])
-    small = lagrangian_advantage(reward, cost, alpha=1.0, standardize_terms=True)
-    large = lagrangian_advantage(100.0 * reward, cost, alpha=1.0, standardize_terms=True)
+    cost = th.tensor([0.5, 1.5, -1.0, -2.0])
+    small = lagrangian_advantage(reward, cost, alpha=1.0, scale=scale)
+    large = lagrangian_advantage(100.0 * reward, cost, alpha=1.0, scale=scale)
     th.testing.assert_close(small, large)
-    # without standardising, the larger reward scale drowns the cost term
+    # without scaling, the larger reward scale drowns the cost term
     raw = lagrangian_advantage(100.0 * reward, cost, alpha=1.0)
     assert th.corrcoef(th.stack([raw, reward]))[0, 1] > 0.999
     assert th.corrcoef(th.stack([large, reward]))[0, 1] < 0.99
+
+
+def test_reward_scale_keeps_a_small_cost_term_small():
+    # skip lengths that barely differ give cost advantages near 0: "reward" leaves them near 0, "both" blows them
+    # up to the size of the reward term
+    reward = th.tensor([1.0, -2.0, 0.5, 3.0, -1.0, 0.2])
+    cost = 1e-3 * th.tensor([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
+    reward_only = lagrangian_advantage(reward, cost, alpha=1.0, scale="reward")
+    both = lagrangian_advantage(reward, cost, alpha=1.0, scale="both")
+    assert th.corrcoef(th.stack([reward_only, reward]))[0, 1] > 0.999
+    assert th.corrcoef(th.stack([both, reward]))[0, 1] < 0.9
+
+
+def test_lagrangian_scale_is_checked():
+    with pytest.raises(ValueError, match=r"lagrangian_scale must be one of .*got 'rewards'"):
+        lagrangian_advantage(th.zeros(2), th.zeros(2), alpha=1.0, scale="rewards")
 
 
 class Samples(NamedTuple):

@@ -16,26 +16,40 @@ def standardize(values: th.Tensor) -> th.Tensor:
     return (values - values.mean()) / (values.std() + 1e-8)
 
 
+LAGRANGIAN_SCALES = ("reward", "both", "none")
+
+
 def lagrangian_advantage(
-    reward_advantages: th.Tensor, cost_advantages: th.Tensor, alpha: float, standardize_terms: bool = False
+    reward_advantages: th.Tensor, cost_advantages: th.Tensor, alpha: float, scale: str = "none"
 ) -> th.Tensor:
     """
     ``(A_R - alpha * A_C) / (1 + |alpha|)``: the Lagrangian advantage, scaled to keep its size while alpha moves
     (alpha is negative only under a band constraint, see :class:`sb3_lazyact.LagrangianCallback`).
 
-    With ``standardize_terms`` each advantage is standardised over the batch first, so that alpha weighs the
-    constraint against the reward in the same units on every task: ``alpha = 1`` gives both the same weight,
-    whatever the scale of the rewards (a reward advantage 100 times larger than the cost advantage would
-    otherwise need an alpha 100 times larger to move the skip head as much).
+    ``scale`` sets the units in which alpha weighs the cost against the reward:
+
+    - ``"reward"``: A_R is standardised over the batch, A_C is left in the cost's own units (inferences, see
+      :func:`sb3_lazyact.common.semi_mdp.decision_cost`). alpha is then the price of one inference in standard
+      deviations of the reward advantage, the same on every task whatever the scale of its rewards, and the cost
+      term keeps its true size when the skip lengths barely vary.
+    - ``"both"``: A_R and A_C are both standardised. The cost term is then blown up to unit size even when the
+      skip lengths differ little between decisions, so a small alpha pushes every state to skip more (measured on
+      CartPole-v1 at eps 0.8: the skip ratio reached the target and the score collapsed to a normalised 0.1).
+    - ``"none"``: raw advantages: alpha is in reward units and the value that holds a target depends on the task
+      (from 2 on CartPole to 17 on LunarLander).
 
     :param reward_advantages: A_R
     :param cost_advantages: A_C
     :param alpha: The Lagrange multiplier
-    :param standardize_terms: Standardise A_R and A_C over the batch before combining them
+    :param scale: ``"reward"``, ``"both"`` or ``"none"`` (see above)
     :return: The combined advantage
     """
-    if standardize_terms:
-        reward_advantages, cost_advantages = standardize(reward_advantages), standardize(cost_advantages)
+    if scale not in LAGRANGIAN_SCALES:
+        raise ValueError(f"lagrangian_scale must be one of {LAGRANGIAN_SCALES}, got {scale!r}")
+    if scale in ("reward", "both"):
+        reward_advantages = standardize(reward_advantages)
+    if scale == "both":
+        cost_advantages = standardize(cost_advantages)
     return (reward_advantages - alpha * cost_advantages) / (1.0 + abs(alpha))
 
 
@@ -86,7 +100,7 @@ class LossCoefficients(NamedTuple):
     :param cost_vf_coef: Weight of the cost value loss
     :param normalize_advantage: Standardise each policy term's advantages over the mini-batch
     :param factored: Clip the skip and action factors separately (see :func:`lazy_ppo_loss`); False: one joint term
-    :param standardize_lagrangian_terms: Standardise A_R and A_C before combining them (see
+    :param lagrangian_scale: The units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see
         :func:`lagrangian_advantage`)
     :param clip_range_vf: Clip both value predictions to ``old +- clip_range_vf`` (None: no clipping)
     """
@@ -98,7 +112,7 @@ class LossCoefficients(NamedTuple):
     cost_vf_coef: float
     normalize_advantage: bool = True
     factored: bool = True
-    standardize_lagrangian_terms: bool = False
+    lagrangian_scale: str = "none"
     clip_range_vf: float | None = None
 
 
@@ -160,7 +174,7 @@ def lazy_ppo_loss(
     """
     reward_advantages = samples.advantages
     lagrangian_advantages = lagrangian_advantage(
-        reward_advantages, samples.cost_advantages, alpha, coefficients.standardize_lagrangian_terms
+        reward_advantages, samples.cost_advantages, alpha, coefficients.lagrangian_scale
     )
     if coefficients.factored:
         terms = [

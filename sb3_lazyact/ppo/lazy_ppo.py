@@ -43,12 +43,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack,
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
 from sb3_lazyact.common.distributions import split_composite_space
 from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, make_lagrangian_callback
-from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
+from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import action_mask_size, get_action_masks, is_masking_supported
 from sb3_lazyact.common.policies import LazyActorCriticPolicy, default_skip_initialisation
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
 from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
 from sb3_lazyact.common.validation import (
+    check_choice,
     check_finite_step,
     check_int_at_least,
     check_lazy_settings,
@@ -204,9 +205,12 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         with the reward advantage ``A_R`` alone (the decision cost does not depend on a given k, so its
         advantage only adds variance to the action's gradient). False: one clipped ratio of the joint
         probability with the Lagrangian advantage (the LazyAct paper's form)
-    :param standardize_lagrangian_terms: Standardise the reward and the cost advantages over each mini-batch
-        before combining them into ``(A_R - alpha A_C) / (1 + alpha)``, so that alpha weighs the constraint in the
-        same units on every task (alpha = 1: equal weight), whatever the scale of the rewards
+    :param lagrangian_scale: The units in which alpha weighs the cost against the reward in
+        ``(A_R - alpha A_C) / (1 + |alpha|)``: ``"reward"`` (default) standardises the reward advantage over each
+        mini-batch and leaves the cost in inferences, so that alpha is the price of an inference in reward standard
+        deviations on every task; ``"both"`` standardises the cost advantage too (it then pushes every state to skip
+        once the skip lengths barely vary: a score collapse on CartPole at eps 0.8); ``"none"`` uses the raw
+        advantages (see :func:`sb3_lazyact.common.losses.lagrangian_advantage`)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (its gradient carries
         a weaker signal than the action head's: the effect of a skip length shows only in later rewards)
     :param n_steps: Decisions per env per rollout; default SB3 PPO's 2048 primitive steps converted to decisions at
@@ -258,7 +262,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         target_kl: float | None = None,
         trainable: str = "all",
         factored_policy_loss: bool = True,
-        standardize_lagrangian_terms: bool = True,
+        lagrangian_scale: str = "reward",
         skip_lr_scale: float = 1.0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -323,7 +327,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.lagrangian_callback = lagrangian_callback
         self.skip_ent_coef = skip_ent_coef
         self.factored_policy_loss = factored_policy_loss
-        self.standardize_lagrangian_terms = standardize_lagrangian_terms
+        self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
         self.cost_vf_coef = cost_vf_coef
         self._n_gradient_steps = 0
         self._num_decisions = 0
@@ -658,7 +662,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         coefficients = self._loss_coefficients(
             clip_range,
             factored=self.factored_policy_loss,
-            standardize_lagrangian_terms=self.standardize_lagrangian_terms,
+            lagrangian_scale=self.lagrangian_scale,
             clip_range_vf=clip_range_vf,
         )
         alpha = self.alpha
@@ -888,7 +892,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         env: GymEnv | str | None = None,
         max_skip: int = 9,
         target_skip_ratio: float = 0.0,
-        trainable: str = "heads",
+        trainable: str = "all",
         initial_no_skip_prob: float | None = None,
         initial_skip_ratio: float | None = None,
         device: th.device | str = "auto",
@@ -907,8 +911,11 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         :func:`sb3_lazyact.common.policies.default_skip_initialisation`), so the constraint holds from the start and
         fine-tuning learns at which states skipping costs reward; the cost head starts at zero.
 
-        ``trainable="heads"`` then trains only ``skip_net``, ``action_net`` (and ``log_std``), ``value_net``
-        and ``cost_value_net``; ``"all"`` trains everything.
+        ``trainable="all"`` (the default) then trains everything; ``"heads"`` only ``skip_net``, ``action_net``
+        (and ``log_std``), ``value_net`` and ``cost_value_net``. A policy that skips much has to act differently
+        (an action held for k steps is not the action of one step), which the heads alone cannot learn: measured
+        on CartPole-v1 at eps 0.8, the heads reached the target at a normalised score of 0.2, the whole network at
+        1.0.
 
         PPO hyperparameters (gamma, gae_lambda, n_epochs, learning_rate, clip_range, ent_coef, vf_coef,
         max_grad_norm) default to the PPO's; ``kwargs`` override them and pass any other LazyPPO argument.
@@ -928,7 +935,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         :param env: Env id, gymnasium env or LazyAct VecEnv (required when the PPO has no env)
         :param max_skip: K
         :param target_skip_ratio: eps
-        :param trainable: ``"heads"`` or ``"all"``
+        :param trainable: ``"all"`` or ``"heads"``
         :param initial_no_skip_prob: Start the skip head at ``P(k = 0) = initial_no_skip_prob`` (the rest uniform)
             instead of the default
         :param initial_skip_ratio: Start the skip head at the maximum-entropy ``pi_k`` with this skip ratio instead
@@ -1013,7 +1020,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
 
 # Settings whose default changed, with the value a model saved before they existed was trained with
-LEGACY_SETTINGS: dict[str, Any] = {"standardize_lagrangian_terms": False}
+LEGACY_SETTINGS: dict[str, Any] = {"lagrangian_scale": "none"}
 LEGACY_POLICY_SETTINGS: dict[str, Any] = {"deterministic_skip": "mode"}
 
 
@@ -1026,6 +1033,9 @@ def legacy_settings(data: dict[str, Any]) -> dict[str, Any]:
     :return: Entries for ``custom_objects`` (top-level attributes, and ``policy_kwargs`` completed)
     """
     settings = {name: value for name, value in LEGACY_SETTINGS.items() if name not in data}
+    if "lagrangian_scale" not in data and data.get("standardize_lagrangian_terms"):
+        # saved while the setting was a bool: True standardised both advantages
+        settings["lagrangian_scale"] = "both"
     policy_kwargs = data.get("policy_kwargs")
     if isinstance(policy_kwargs, dict):
         missing = {name: value for name, value in LEGACY_POLICY_SETTINGS.items() if name not in policy_kwargs}

@@ -1,0 +1,432 @@
+"""
+The skip/score frontier: LazyPPO with the defaults against the trivial lazy policy, PPO with a fixed action repeat.
+
+Per task and seed, from the shipped rl-zoo PPO baseline (``benchmarks.baselines``), for the same budget of
+primitive steps:
+
+- **LazyPPO** at each target eps: ``LazyPPO.from_ppo(ppo, env, max_skip=9, target_skip_ratio=eps).learn(budget)``,
+  nothing else set (``benchmarks.constraint_defaults.run_cell``), deployed with ``predict(deterministic=True)``;
+- **PPO with a fixed repeat n** (every action held for n primitive steps, skip ratio ``1 - 1/n``): the same
+  baseline fine-tuned on the repeated env with its own hyperparameters and ``gamma^n`` per decision until it has
+  run the same number of primitive steps (n = 1 is plain PPO given the same extra budget);
+- **TempoDQN** (TempoRL, the action repeat learned by a skip Q-network) trained from scratch with rl-zoo's DQN
+  hyperparameters of the task for rl-zoo's DQN budget (it is not a fine-tuning method), if rl-zoo has them.
+
+Every policy is evaluated deterministically on the same seeded episodes; the normalised score is
+``(S - S_random) / (S_PPO - S_random)``, S_PPO the baseline's score on those episodes. The table gives each cell
+per seed, the summary the mean and spread over seeds; the plot (one per task) the normalised score against the
+deployed skip ratio.
+
+    python -m benchmarks.frontier --tasks CartPole-v1 --seeds 0 1 2 --workers 2
+
+Each finished cell is kept in ``results/frontier_cells/`` (with the commit it ran on), so a run that stops can be
+continued and tasks can be run one by one; ``--fresh`` ignores the kept cells.
+"""
+
+import argparse
+import json
+import multiprocessing
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+from benchmarks.baselines import load_baseline, paths, zoo_hyperparameters
+from benchmarks.common import RESULTS_DIR, write_results
+from benchmarks.constraint_defaults import BUDGETS, EVAL_EPISODES, eval_env, normalised, run_cell
+from sb3_lazyact import evaluate_lazy_policy
+
+TARGETS = (0.5, 0.7, 0.8, 0.85)
+REPEATS = (2, 3, 5, 7)
+CELL_DIR = RESULTS_DIR / "frontier_cells"
+
+
+class FixedRepeat(gym.Wrapper):
+    """
+    Hold every action for ``repeat`` primitive steps (fewer where the episode ends), summing the rewards;
+    ``info["primitive_steps"]`` says how many ran.
+
+    :param env: The primitive env (with its ``Monitor`` inside, so that episode statistics stay primitive)
+    :param repeat: n
+    """
+
+    def __init__(self, env: gym.Env, repeat: int) -> None:
+        super().__init__(env)
+        self.repeat = repeat
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        total = 0.0
+        steps = 0
+        for _ in range(self.repeat):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            steps += 1
+            if terminated or truncated:
+                break
+        info["primitive_steps"] = steps
+        return obs, total, terminated, truncated, info
+
+
+class PrimitiveBudget(BaseCallback):
+    """Stop training once the envs have run ``budget`` primitive steps (read from ``info["primitive_steps"]``)."""
+
+    def __init__(self, budget: int) -> None:
+        super().__init__()
+        self.budget = budget
+        self.primitive_steps = 0
+        self.decisions = 0
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            self.primitive_steps += int(info["primitive_steps"])
+            self.decisions += 1
+        return self.primitive_steps < self.budget
+
+
+def repeat_env(task: str, n_envs: int, seed: int, repeat: int) -> VecEnv:
+    return make_vec_env(task, n_envs=n_envs, seed=seed, wrapper_class=FixedRepeat, wrapper_kwargs={"repeat": repeat})
+
+
+def with_baseline_normalisation(task: str, env: VecEnv) -> VecEnv:
+    """Wrap ``env`` in the baseline's frozen ``VecNormalize`` statistics where the task has them."""
+    normalizer_path = paths(task, 0)[1]
+    if not normalizer_path.exists():
+        return env
+    normalizer = VecNormalize.load(str(normalizer_path), env)
+    normalizer.training = False
+    normalizer.norm_reward = False
+    return normalizer
+
+
+def baseline_scores(task: str, seed: int) -> tuple[float, float]:
+    """:return: The baseline PPO's score on the seed's evaluation episodes, and the random policy's score"""
+    ppo, record = load_baseline(task, seed=0)
+    # as run_cell measures it: evaluate_lazy_policy applies the PPO's VecNormalize statistics itself
+    result = evaluate_lazy_policy(ppo, eval_env(task, seed), n_eval_episodes=EVAL_EPISODES, count_flops=False)
+    return float(result["mean_reward"]), float(record["random_score"])
+
+
+def repeat_cell(task: str, repeat: int, seed: int, budget: int) -> dict[str, Any]:
+    """Fine-tune the baseline with a fixed repeat for ``budget`` primitive steps and evaluate it."""
+    hyperparameters = zoo_hyperparameters(task)
+    ppo, _ = load_baseline(task, seed=0)
+    env = with_baseline_normalisation(task, repeat_env(task, int(hyperparameters.get("n_envs", 1)), seed, repeat))
+    model = PPO.load(
+        str(paths(task, 0)[0]), env=env, device="cpu", seed=seed, custom_objects={"gamma": float(ppo.gamma) ** repeat}
+    )
+    counter = PrimitiveBudget(budget)
+    start = time.perf_counter()
+    model.learn(budget, callback=counter)
+    seconds = time.perf_counter() - start
+    test_env = with_baseline_normalisation(task, repeat_env(task, 1, 10_000 + seed, repeat))
+    returns, lengths = evaluate_policy(
+        model, test_env, n_eval_episodes=EVAL_EPISODES, deterministic=True, return_episode_rewards=True
+    )
+    # Monitor sits inside the repeat: lengths are primitive steps; decisions are ceil(length / n) per episode
+    decisions = sum(int(np.ceil(length / repeat)) for length in lengths)
+    steps = int(np.sum(lengths))
+    return {
+        "kind": "repeat",
+        "repeat": repeat,
+        "score": float(np.mean(returns)),
+        "skip_ratio": 1.0 - decisions / steps,
+        "train_primitive_steps": counter.primitive_steps,
+        "train_seconds": seconds,
+    }
+
+
+def lazy_cell(task: str, eps: float, seed: int, budget: int) -> dict[str, Any]:
+    """LazyPPO with the defaults at target eps, deployed with its default rule."""
+    cell = run_cell(task, eps, seed, "defaults", budget)
+    deployed = cell["deployed"][cell["default_rule"]]
+    return {
+        "kind": "lazy",
+        "eps": eps,
+        "score": deployed["score"],
+        "skip_ratio": deployed["skip_ratio"],
+        "in_band": deployed["in_band"],
+        "alpha": cell["alpha"],
+        "trace": cell["trace"],
+        "sampled": cell["sampled"],
+        "train_seconds": cell["train_seconds"],
+    }
+
+
+def tempo_cell(task: str, seed: int) -> dict[str, Any]:
+    """TempoDQN from scratch with rl-zoo's DQN hyperparameters and budget for the task."""
+    from sb3_lazyact.baselines import TempoDQN
+
+    hyperparameters = zoo_dqn_hyperparameters(task)
+    budget = int(float(hyperparameters.pop("n_timesteps")))
+    policy = hyperparameters.pop("policy", "MlpPolicy")
+    n_envs = int(hyperparameters.pop("n_envs", 1))
+    if isinstance(hyperparameters.get("policy_kwargs"), str):
+        hyperparameters["policy_kwargs"] = eval(hyperparameters["policy_kwargs"])  # rl-zoo writes them as code
+    model = TempoDQN(policy, make_vec_env(task, n_envs=n_envs, seed=seed), skip_dim=10, seed=seed, **hyperparameters)
+    start = time.perf_counter()
+    model.learn(budget)
+    seconds = time.perf_counter() - start
+    result = evaluate_lazy_policy(model, eval_env(task, seed), n_eval_episodes=EVAL_EPISODES, count_flops=False)
+    return {
+        "kind": "tempo",
+        "score": float(result["mean_reward"]),
+        "skip_ratio": float(result["skip_ratio"]),
+        "budget": budget,
+        "train_seconds": seconds,
+    }
+
+
+def zoo_dqn_hyperparameters(task: str) -> dict[str, Any]:
+    import rl_zoo3
+    import yaml
+
+    path = Path(rl_zoo3.__file__).resolve().parent / "hyperparams" / "dqn.yml"
+    with open(path) as file:
+        return dict(yaml.safe_load(file)[task])
+
+
+def has_zoo_dqn(task: str) -> bool:
+    try:
+        zoo_dqn_hyperparameters(task)
+    except KeyError:
+        return False
+    return True
+
+
+def commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def cell_path(job: dict[str, Any]) -> Path:
+    parameter = {"lazy": f"eps{job.get('eps')}", "repeat": f"n{job.get('repeat')}", "tempo": "tempo"}[job["kind"]]
+    return CELL_DIR / f"{job['task'].replace('/', '_')}_{parameter}_seed{job['seed']}.json"
+
+
+def run_job(job: dict[str, Any]) -> dict[str, Any]:
+    """Run one cell (in a worker process) and keep it."""
+    th.set_num_threads(1)
+    task, seed, budget = job["task"], job["seed"], job["budget"]
+    if job["kind"] == "lazy":
+        result = lazy_cell(task, job["eps"], seed, budget)
+    elif job["kind"] == "repeat":
+        result = repeat_cell(task, job["repeat"], seed, budget)
+    else:
+        result = tempo_cell(task, seed)
+    result.update(task=task, seed=seed, budget=result.get("budget", budget), commit=job["commit"])
+    CELL_DIR.mkdir(parents=True, exist_ok=True)
+    cell_path(job).write_text(json.dumps(result, default=float) + "\n")
+    label = {"lazy": f"eps {job.get('eps')}", "repeat": f"repeat {job.get('repeat')}", "tempo": "TempoDQN"}[job["kind"]]
+    print(
+        f"{task} seed {seed} {label}: score {result['score']:.1f}, skip ratio {result['skip_ratio']:.3f} "
+        f"({result['train_seconds']:.0f} s)",
+        flush=True,
+    )
+    return result
+
+
+def interpolate(points: list[tuple[float, float]], ratio: float) -> float | None:
+    """Piecewise-linear value of a frontier (sorted by skip ratio) at ``ratio``; None outside its range."""
+    xs = [x for x, _ in points]
+    if not points or ratio < xs[0] - 1e-9 or ratio > xs[-1] + 1e-9:
+        return None
+    return float(np.interp(ratio, xs, [y for _, y in points]))
+
+
+def summarise(task: str, cells: list[dict[str, Any]], scores: dict[int, tuple[float, float]]) -> dict[str, Any]:
+    """Mean and spread of each method's normalised score and skip ratio over seeds, and the frontier verdict."""
+    for cell in cells:
+        ppo_score, random_score = scores[cell["seed"]]
+        cell["normalised"] = normalised(cell["score"], ppo_score, random_score)
+    groups: dict[tuple[str, Any], list[dict[str, Any]]] = {}
+    for cell in cells:
+        key = (cell["kind"], cell.get("eps", cell.get("repeat")))
+        groups.setdefault(key, []).append(cell)
+    rows = []
+    for (kind, parameter), group in sorted(groups.items(), key=lambda item: (item[0][0], item[0][1] or 0)):
+        rows.append(
+            {
+                "kind": kind,
+                "parameter": parameter,
+                "seeds": sorted(cell["seed"] for cell in group),
+                "skip_ratio": float(np.mean([cell["skip_ratio"] for cell in group])),
+                "skip_ratio_std": float(np.std([cell["skip_ratio"] for cell in group])),
+                "normalised": float(np.mean([cell["normalised"] for cell in group])),
+                "normalised_std": float(np.std([cell["normalised"] for cell in group])),
+                "normalised_min": float(min(cell["normalised"] for cell in group)),
+                "in_band": sum(bool(cell.get("in_band")) for cell in group) if kind == "lazy" else None,
+            }
+        )
+    lazy_points = sorted((row["skip_ratio"], row["normalised"]) for row in rows if row["kind"] == "lazy")
+    comparisons = []
+    for row in rows:
+        if row["kind"] != "repeat" or row["parameter"] == 1:
+            continue
+        lazy_score = interpolate(lazy_points, row["skip_ratio"])
+        comparisons.append(
+            {
+                "repeat": row["parameter"],
+                "skip_ratio": row["skip_ratio"],
+                "repeat_score": row["normalised"],
+                "lazy_score": lazy_score,
+            }
+        )
+    compared = [c for c in comparisons if c["lazy_score"] is not None]
+    # seed noise: a LazyPPO point within the larger of the two spreads counts as "at" the fixed repeat
+    noise = max([row["normalised_std"] for row in rows] or [0.0])
+    at_or_above = all(c["lazy_score"] >= c["repeat_score"] - noise for c in compared) if compared else None
+    return {"task": task, "rows": rows, "comparisons": comparisons, "at_or_above": at_or_above, "noise": noise}
+
+
+def plot(summary: dict[str, Any], cells: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 4.2))
+    styles = {"lazy": ("LazyPPO (defaults, per eps)", "C0", "o-"), "repeat": ("PPO, fixed repeat n", "C1", "s--")}
+    for kind, (label, colour, style) in styles.items():
+        rows = sorted((row for row in summary["rows"] if row["kind"] == kind), key=lambda row: row["skip_ratio"])
+        if not rows:
+            continue
+        axis.errorbar(
+            [row["skip_ratio"] for row in rows],
+            [row["normalised"] for row in rows],
+            xerr=[row["skip_ratio_std"] for row in rows],
+            yerr=[row["normalised_std"] for row in rows],
+            fmt=style,
+            color=colour,
+            label=label,
+            capsize=3,
+        )
+        for row in rows:
+            name = f"eps {row['parameter']}" if kind == "lazy" else f"n={row['parameter']}"
+            axis.annotate(
+                name, (row["skip_ratio"], row["normalised"]), textcoords="offset points", xytext=(4, -10), fontsize=7
+            )
+        seeds = [cell for cell in cells if cell["kind"] == kind]
+        axis.scatter([c["skip_ratio"] for c in seeds], [c["normalised"] for c in seeds], color=colour, alpha=0.25, s=12)
+    tempo = [row for row in summary["rows"] if row["kind"] == "tempo"]
+    for row in tempo:
+        axis.errorbar(
+            [row["skip_ratio"]], [row["normalised"]], xerr=[row["skip_ratio_std"]], yerr=[row["normalised_std"]],
+            fmt="^", color="C2", label="TempoDQN (from scratch)", capsize=3,
+        )  # fmt: skip
+    axis.axhline(1.0, color="grey", linewidth=0.8, linestyle=":")
+    axis.set_xlabel("deployed skip ratio")
+    axis.set_ylabel("normalised score")
+    axis.set_title(f"{summary['task']}: skip/score frontier")
+    axis.legend(fontsize=8, loc="lower left")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[int, tuple[float, float]]) -> str:
+    task = summary["task"]
+    budget = BUDGETS[task]
+    lines = [
+        f"# Skip/score frontier on {task}",
+        "",
+        f"From the shipped PPO baseline, {budget} primitive steps of fine-tuning each: LazyPPO with the defaults "
+        "(`from_ppo(ppo, env, max_skip=9, target_skip_ratio=eps)`, deployed deterministically) and PPO with a fixed "
+        "action repeat n (gamma^n per decision); TempoDQN from scratch on rl-zoo's DQN budget. Deterministic "
+        f"evaluation on {EVAL_EPISODES} seeded episodes; normalised score (S - S_random) / (S_PPO - S_random), "
+        "S_PPO the baseline's score on the same episodes.",
+        "",
+        "| method | seeds | deployed skip ratio | normalised score (mean +- std, min) | LazyPPO in band |",
+        "|---|---|---|---|---|",
+    ]
+    for row in summary["rows"]:
+        name = {"lazy": f"LazyPPO eps {row['parameter']}", "repeat": f"PPO repeat {row['parameter']}", "tempo": "TempoDQN"}[
+            row["kind"]
+        ]
+        band = f"{row['in_band']}/{len(row['seeds'])}" if row["kind"] == "lazy" else ""
+        lines.append(
+            f"| {name} | {len(row['seeds'])} | {row['skip_ratio']:.3f} +- {row['skip_ratio_std']:.3f} | "
+            f"{row['normalised']:.2f} +- {row['normalised_std']:.2f} ({row['normalised_min']:.2f}) | {band} |"
+        )
+    lines += ["", "At the fixed repeats' skip ratios (LazyPPO's frontier interpolated between its eps points):", ""]
+    for c in summary["comparisons"]:
+        lazy = "outside LazyPPO's range" if c["lazy_score"] is None else f"LazyPPO {c['lazy_score']:.2f}"
+        lines.append(
+            f"- repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}): fixed repeat {c['repeat_score']:.2f}, {lazy}"
+        )
+    verdict = {True: "at or above", False: "below", None: "not comparable (no shared skip ratio)"}[summary["at_or_above"]]
+    lines += [
+        "",
+        f"**Verdict:** LazyPPO's frontier is {verdict} the fixed repeat's at every skip ratio both reach "
+        f"(within seed noise, {summary['noise']:.2f}).",
+        "",
+        "Per seed:",
+        "",
+        "| method | seed | score | normalised | skip ratio | S_PPO / S_random | train s | commit |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for cell in sorted(cells, key=lambda c: (c["kind"], c.get("eps", c.get("repeat")) or 0, c["seed"])):
+        name = {"lazy": f"LazyPPO eps {cell.get('eps')}", "repeat": f"PPO repeat {cell.get('repeat')}", "tempo": "TempoDQN"}[
+            cell["kind"]
+        ]
+        ppo_score, random_score = scores[cell["seed"]]
+        lines.append(
+            f"| {name} | {cell['seed']} | {cell['score']:.1f} | {cell['normalised']:.2f} | {cell['skip_ratio']:.3f} | "
+            f"{ppo_score:.1f} / {random_score:.1f} | {cell['train_seconds']:.0f} | {cell['commit']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["CartPole-v1", "Acrobot-v1"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--targets", nargs="+", type=float, default=list(TARGETS))
+    parser.add_argument("--repeats", nargs="+", type=int, default=list(REPEATS))
+    parser.add_argument("--no-tempo", action="store_true", help="leave TempoDQN out")
+    parser.add_argument("--workers", type=int, default=2, help="cells trained at once (one torch thread each)")
+    parser.add_argument("--fresh", action="store_true", help="re-run cells that were kept from an earlier run")
+    args = parser.parse_args()
+    head = commit()
+    jobs = []
+    for task in args.tasks:
+        for seed in args.seeds:
+            base = {"task": task, "seed": seed, "budget": BUDGETS[task], "commit": head}
+            jobs += [{**base, "kind": "lazy", "eps": eps} for eps in args.targets]
+            jobs += [{**base, "kind": "repeat", "repeat": n} for n in args.repeats]
+            if not args.no_tempo and has_zoo_dqn(task):
+                jobs.append({**base, "kind": "tempo"})
+    todo = [job for job in jobs if args.fresh or not cell_path(job).exists()]
+    print(f"{len(jobs)} cells, {len(jobs) - len(todo)} kept from earlier runs, {len(todo)} to run", flush=True)
+    # the longest cells first, so that the two workers finish together
+    todo.sort(key=lambda job: {"lazy": 0, "tempo": 1, "repeat": 2}[job["kind"]])
+    if args.workers > 1 and len(todo) > 1:
+        with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
+            pool.map(run_job, todo, chunksize=1)
+    else:
+        for job in todo:
+            run_job(job)
+    for task in args.tasks:
+        cells = [json.loads(cell_path(job).read_text()) for job in jobs if job["task"] == task]
+        scores = {seed: baseline_scores(task, seed) for seed in args.seeds}
+        summary = summarise(task, cells, scores)
+        stem = f"frontier_{task.replace('/', '_').replace('-', '_').lower()}"
+        plot(summary, cells, RESULTS_DIR / f"{stem}.png")
+        write_results(stem, markdown(summary, cells, scores), {"summary": summary, "cells": cells})
+        print(f"{task}: frontier {summary['at_or_above']}; table {stem}.md, plot {stem}.png", flush=True)
+
+
+if __name__ == "__main__":
+    main()
