@@ -158,8 +158,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
     The default multiplier is meant to need no tuning per task (every setting below is in units that do not depend
     on the task or the batch settings): the skip head starts at the target (the maximum-entropy ``pi_k`` whose skip
-    ratio is eps), the reward and cost advantages are standardised before alpha weighs them, and alpha is a PI
-    controller (``alpha_kp`` 0.5, integral gain ``alpha_lr`` 0.5 per rollout) on the skip ratio of the deployed
+    ratio is eps), the reward advantage is standardised before alpha weighs the cost (in inferences) against it,
+    and alpha is a PI controller (``alpha_kp`` 2, integral gain ``alpha_lr`` 2 per rollout) on the skip ratio of the deployed
     policy's skip lengths (``alpha_measure="deployed"``, the rounded expected skip length, ``deterministic_skip="mean"``)
     that holds it in ``[eps, eps + 0.05]`` (``skip_ratio_tolerance``). The README's constraint section gives the
     measurements behind these choices and where they fall short.
@@ -234,10 +234,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         env: GymEnv | str,
         max_skip: int = 9,
         target_skip_ratio: float = 0.0,
-        alpha_lr: float = 0.5,
+        alpha_lr: float = 2.0,
         alpha_update_interval: int = 100,
         initial_alpha: float = 0.0,
-        alpha_kp: float = 0.5,
+        alpha_kp: float = 2.0,
         alpha_kd: float = 0.0,
         alpha_per_rollout: bool = True,
         skip_ratio_tolerance: float | None = 0.05,
