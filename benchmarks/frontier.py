@@ -270,25 +270,29 @@ def summarise(task: str, cells: list[dict[str, Any]], scores: dict[int, tuple[fl
                 "in_band": sum(bool(cell.get("in_band")) for cell in group) if kind == "lazy" else None,
             }
         )
-    lazy_points = sorted((row["skip_ratio"], row["normalised"]) for row in rows if row["kind"] == "lazy")
+    lazy_rows = sorted((row for row in rows if row["kind"] == "lazy"), key=lambda row: row["skip_ratio"])
+    lazy_points = [(row["skip_ratio"], row["normalised"]) for row in lazy_rows]
+    lazy_spread = [(row["skip_ratio"], row["normalised_std"]) for row in lazy_rows]
     comparisons = []
     for row in rows:
         if row["kind"] != "repeat" or row["parameter"] == 1:
             continue
         lazy_score = interpolate(lazy_points, row["skip_ratio"])
+        # seed noise of the comparison: the larger spread over seeds of the two sides
+        lazy_std = interpolate(lazy_spread, row["skip_ratio"]) or 0.0
         comparisons.append(
             {
                 "repeat": row["parameter"],
                 "skip_ratio": row["skip_ratio"],
                 "repeat_score": row["normalised"],
                 "lazy_score": lazy_score,
+                "noise": max(row["normalised_std"], lazy_std),
             }
         )
     compared = [c for c in comparisons if c["lazy_score"] is not None]
-    # seed noise: a LazyPPO point within the larger of the two spreads counts as "at" the fixed repeat
-    noise = max([row["normalised_std"] for row in rows] or [0.0])
-    at_or_above = all(c["lazy_score"] >= c["repeat_score"] - noise for c in compared) if compared else None
-    return {"task": task, "rows": rows, "comparisons": comparisons, "at_or_above": at_or_above, "noise": noise}
+    # "at" the fixed repeat: within the comparison's seed noise
+    at_or_above = all(c["lazy_score"] >= c["repeat_score"] - c["noise"] for c in compared) if compared else None
+    return {"task": task, "rows": rows, "comparisons": comparisons, "at_or_above": at_or_above}
 
 
 def plot(summary: dict[str, Any], cells: list[dict[str, Any]], path: Path) -> None:
@@ -362,7 +366,9 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
         )
     lines += ["", "At the fixed repeats' skip ratios (LazyPPO's frontier interpolated between its eps points):", ""]
     for c in summary["comparisons"]:
-        lazy = "outside LazyPPO's range" if c["lazy_score"] is None else f"LazyPPO {c['lazy_score']:.2f}"
+        lazy = (
+            "outside LazyPPO's range" if c["lazy_score"] is None else f"LazyPPO {c['lazy_score']:.2f} (noise {c['noise']:.2f})"
+        )
         lines.append(
             f"- repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}): fixed repeat {c['repeat_score']:.2f}, {lazy}"
         )
@@ -370,7 +376,7 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
     lines += [
         "",
         f"**Verdict:** LazyPPO's frontier is {verdict} the fixed repeat's at every skip ratio both reach "
-        f"(within seed noise, {summary['noise']:.2f}).",
+        '("at": within the larger standard deviation over seeds of the two).',
         "",
         "Per seed:",
         "",

@@ -67,3 +67,44 @@ def test_a_change_where_seeds_agree_is_outside_noise():
     cells = by_cell(compare(first, second))
     assert not cells[("CartPole-v1", "LazyPPO 0.8", "score")]["within_noise"]
     assert cells[("CartPole-v1", "LazyPPO 0.8", "skip ratio")]["within_noise"]
+
+
+def test_fixed_repeat_holds_the_action_and_counts_primitive_steps():
+    import gymnasium as gym
+
+    from benchmarks.frontier import FixedRepeat
+
+    env = FixedRepeat(gym.make("CartPole-v1"), repeat=3)
+    env.reset(seed=0)
+    _, reward, terminated, truncated, info = env.step(0)
+    assert (reward, info["primitive_steps"]) == (3.0, 3)
+    # pushing one way ends the episode; the last repeat stops there and says how many steps ran
+    steps = [info["primitive_steps"]]
+    while not (terminated or truncated):
+        _, reward, terminated, truncated, info = env.step(0)
+        steps.append(info["primitive_steps"])
+    assert all(n == 3 for n in steps[:-1]) and 1 <= steps[-1] <= 3
+    assert reward == steps[-1]
+
+
+def frontier_cell(kind: str, parameter: float, seed: int, score: float, ratio: float) -> dict:
+    key = "eps" if kind == "lazy" else "repeat"
+    return {"kind": kind, key: parameter, "seed": seed, "score": score, "skip_ratio": ratio, "in_band": True}
+
+
+def test_frontier_verdict_compares_at_the_fixed_repeats_skip_ratios():
+    from benchmarks.frontier import interpolate, summarise
+
+    assert interpolate([(0.5, 1.0), (0.8, 0.4)], 0.7) == pytest.approx(0.6)
+    assert interpolate([(0.5, 1.0), (0.8, 0.4)], 0.9) is None
+    scores = {0: (100.0, 0.0), 1: (100.0, 0.0)}
+    lazy = [frontier_cell("lazy", eps, seed, score, eps) for seed in (0, 1) for eps, score in ((0.5, 100.0), (0.8, 40.0))]
+    # a fixed repeat 3 (0.667) at 80: LazyPPO's frontier there is 100 - 60 * (0.167 / 0.3) = 66.7, below it
+    above = summarise("T", lazy + [frontier_cell("repeat", 3, s, 80.0, 2 / 3) for s in (0, 1)], scores)
+    assert above["at_or_above"] is False
+    assert above["comparisons"][0]["lazy_score"] == pytest.approx(1.0 - 0.6 * (2 / 3 - 0.5) / 0.3)
+    below = summarise("T", lazy + [frontier_cell("repeat", 3, s, 50.0, 2 / 3) for s in (0, 1)], scores)
+    assert below["at_or_above"] is True
+    # a repeat outside LazyPPO's range of skip ratios is not compared
+    outside = summarise("T", lazy + [frontier_cell("repeat", 7, s, 10.0, 6 / 7) for s in (0, 1)], scores)
+    assert outside["at_or_above"] is None
