@@ -425,7 +425,12 @@ def main() -> None:
         for job in todo:
             run_job(job)
     for task in args.tasks:
-        cells = [json.loads(cell_path(job).read_text()) for job in jobs if job["task"] == task]
+        # every kept cell of the task (also those of an earlier run with other options, e.g. its TempoDQN cells)
+        kept = sorted(CELL_DIR.glob(f"{task.replace('/', '_')}_*_seed*.json"))
+        cells = [cell for cell in (json.loads(path.read_text()) for path in kept) if cell["seed"] in args.seeds]
+        missing = [cell_path(job).name for job in jobs if job["task"] == task and not cell_path(job).exists()]
+        if missing:
+            print(f"{task}: cells missing from the table (not run): {missing}", flush=True)
         scores = {seed: baseline_scores(task, seed) for seed in args.seeds}
         summary = summarise(task, cells, scores)
         stem = f"frontier_{task.replace('/', '_').replace('-', '_').lower()}"
