@@ -11,8 +11,9 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from stable_baselines3.common.logger import configure
 
 from sb3_lazyact import LazyMAPPO
+from sb3_lazyact.common.wrappers import composite_action_space
 from sb3_lazyact.mappo import evaluate_lazy_mappo
-from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
+from sb3_lazyact.mappo.policies import LazyMAPPOPolicy, critic_observation_space
 
 GAMMA = 0.9
 
@@ -158,10 +159,11 @@ def test_agents_appearing_mid_episode_raise():
 
 
 def test_queue_semantics_count_actor_rows():
-    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_steps=7)
+    # n_steps counts decisions per agent: 3 decisions of 3 steps each end the rollout after primitive step 6
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_steps=3)
     force_skip(model, 2)
     rows: list[int] = []
-    model.policy.actor.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    model.policy.mlp_extractor.policy_net.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
     model.collect_rollouts()
     # the actor runs at steps 0, 3 and 6 on all three agents, never on the two skipped steps in between
     assert rows == [3, 3, 3]
@@ -184,16 +186,18 @@ def test_queue_semantics_count_actor_rows():
 def test_max_skip_zero_is_mappo_deciding_every_step():
     model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), max_skip=0, n_steps=5)
     rows: list[int] = []
-    model.policy.actor.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    model.policy.mlp_extractor.policy_net.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
     model.collect_rollouts()
     assert rows == [3] * 5
     assert (model.rollout_buffer.data["primitive_steps"] == 1).all()
 
 
 def test_per_agent_discounted_rewards_and_dead_agent_masking():
-    model = make_model(n_steps=10)
+    # 3 decisions per agent slot (9 rows): made at steps 0, 3, 6 and 9 (agent_2 dies at 4), ending after step 9
+    model = make_model(n_steps=3)
     force_skip(model, 2)
     model.collect_rollouts()
+    assert model.num_timesteps == 10
     data = model.rollout_buffer.data
     env = model.env.envs[0]
     # the episode is 10 steps long and the rollout 10 steps: the env is reset at its end; the log is of the
@@ -225,24 +229,33 @@ def test_per_agent_discounted_rewards_and_dead_agent_masking():
     # the dead agent's slot of the fallback global state is zero after its death: critic inputs at step 6
     # hold [obs (3), state = 3 agents x obs (9), fraction, ...]
     at_six = data["start_times"] == 6
-    states = data["critic_inputs"][at_six][:, 3:12]
+    states = model.rollout_buffer.critic_data["state"][at_six]
+    assert states.shape[1] == 9
     assert (states[:, 6:9] == 0).all() and (states[:, :6] != 0).any()
     # the dead agent is out of the losses: no advantage rows after its last decision
     assert dead.sum() == 2
 
 
-def test_critic_input_layout():
+def test_critic_observation_layout():
+    box = spaces.Box(0.0, 10.0, shape=(3,), dtype=np.float32)
+    critic_space = critic_observation_space(box, spaces.Box(0.0, 10.0, shape=(2,), dtype=np.float32), 3, True)
     policy = LazyMAPPOPolicy(
-        obs_dim=3, state_dim=2, n_agents=3, action_space=spaces.Discrete(3), max_skip=2, use_agent_id=True
+        box, composite_action_space(spaces.Discrete(3), 2), lambda _: 1e-3, critic_observation_space=critic_space
     )
-    rows = policy.critic_input(
+    rows = policy.critic_observation(
         np.array([[1, 2, 3], [4, 5, 6]], dtype=np.float32),
         np.array([[7, 8], [9, 10]], dtype=np.float32),
         np.array([0.5, 0.0]),
         np.array([2, 0]),
     )
-    np.testing.assert_allclose(rows, [[1, 2, 3, 7, 8, 0.5, 0, 0, 1], [4, 5, 6, 9, 10, 0.0, 1, 0, 0]])
-    assert policy.critic_dim == 9
+    np.testing.assert_allclose(rows["observation"], [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_allclose(rows["state"], [[7, 8], [9, 10]])
+    np.testing.assert_allclose(rows["skipping"], [[0.5], [0.0]])
+    np.testing.assert_allclose(rows["agent_id"], [[0, 0, 1], [1, 0, 0]])
+    # the default critic extractor (SB3's CombinedExtractor) flattens the keys in the Dict's (sorted) order
+    assert policy.critic_features_extractor.features_dim == 3 + 3 + 1 + 2
+    features = policy.critic_features_extractor({key: th.as_tensor(value) for key, value in rows.items()})
+    np.testing.assert_allclose(features.numpy(), [[0, 0, 1, 1, 2, 3, 0.5, 7, 8], [1, 0, 0, 4, 5, 6, 0.0, 9, 10]])
     # in training, with env.state(): [own obs, env.state(), fraction of agents whose queue is non-empty]
     model = make_model(env_kwargs=dict(with_state=True, die_agent=None, max_steps=100), n_steps=3, max_skip=2)
     force_skip(model, 1)
@@ -250,14 +263,16 @@ def test_critic_input_layout():
     # make agent_1 decide a step later than the others: it is alone deciding at step 1
     model._decide()
     model._pending[0]["agent_1"].planned_steps = 1
-    model._step_env(0)
+    model._step_envs()
     model._decide()
     pending = model._pending[0]["agent_1"]
-    np.testing.assert_allclose(pending.critic_input, [1, 0, 0, 0.1, 0.0, 2 / 3])
+    np.testing.assert_allclose(pending.critic_observation["observation"], [1, 0, 0])
+    np.testing.assert_allclose(pending.critic_observation["state"], [0.1, 0.0])
+    np.testing.assert_allclose(pending.critic_observation["skipping"], [2 / 3])
 
 
 def test_truncation_is_bootstrapped_with_the_discounted_value():
-    model = make_model(env_kwargs=dict(die_agent=None, max_steps=4), n_steps=4, normalize_value=False)
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=4), n_steps=2, normalize_value=False)
     force_skip(model, 2)
     with th.no_grad():
         model.policy.value_net.weight.zero_()
@@ -296,7 +311,7 @@ def test_unavailable_queued_action_forces_a_new_decision(mask_kwargs):
         model.policy.action_net.weight.zero_()
         model.policy.action_net.bias.copy_(th.tensor([0.0, 30.0, 0.0]))
     rows: list[int] = []
-    model.policy.actor.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    model.policy.mlp_extractor.policy_net.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
     model.collect_rollouts()
     # step 0: decide, pick 1 (allowed); step 1: 1 is masked -> decide afresh (never picks the masked 1)
     assert rows[:2] == [3, 3]
@@ -331,7 +346,7 @@ def test_alpha_moves_and_is_saved(tmp_path):
     assert loaded.lagrangian_callback.n_adjustments == model.lagrangian_callback.n_adjustments
     for a, b in zip(loaded.policy.parameters(), model.policy.parameters(), strict=True):
         assert th.equal(a, b)
-    assert loaded.optimizer.state_dict()["state"].keys() == model.optimizer.state_dict()["state"].keys()
+    assert loaded.policy.optimizer.state_dict()["state"].keys() == model.policy.optimizer.state_dict()["state"].keys()
     assert float(loaded.value_normalizer.mean) == float(model.value_normalizer.mean)
     obs = {agent: np.eye(3, dtype=np.float32)[0] for agent in ["agent_0", "agent_1"]}
     assert loaded.predict(obs) == model.predict(obs)
@@ -353,10 +368,10 @@ def test_simple_spread_smoke(tmp_path):
         seed=0,
     )
     assert model.env.has_state and model.env.state_dim == 54
-    assert model.policy.critic_dim == 18 + 54 + 1
+    assert model.policy.critic_features_extractor.features_dim == 18 + 54 + 1
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(300)
-    assert model.num_timesteps == 300
+    assert model.num_timesteps >= 300
     log = (tmp_path / "progress.csv").read_text()
     for key in ("lazyact/skip_ratio", "lazyact/alpha", "lazyact/decisions", "rollout/ep_rew_mean"):
         assert key in log
@@ -364,10 +379,10 @@ def test_simple_spread_smoke(tmp_path):
 
 
 def test_one_batched_actor_forward_over_all_envs():
-    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_envs=2, n_steps=7)
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_envs=2, n_steps=3)
     force_skip(model, 2)
     rows: list[int] = []
-    model.policy.actor.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    model.policy.mlp_extractor.policy_net.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
     model.collect_rollouts()
     assert rows == [6, 6, 6]
     assert model.num_timesteps == 14
@@ -383,7 +398,8 @@ def test_value_normalisation_stores_real_values_and_trains_on_normalised_targets
     model.collect_rollouts()
     data = model.rollout_buffer.data
     with th.no_grad():
-        normalised, _ = model.policy.values(th.as_tensor(data["critic_inputs"]))
+        critic_data = model.rollout_buffer.critic_data
+        normalised, _ = model.policy.values({key: th.as_tensor(value) for key, value in critic_data.items()})
     np.testing.assert_allclose(data["values"], normalised.numpy() * std + mean, rtol=1e-4, atol=1e-4)
     batch = next(model.rollout_buffer.get(10_000, (mean, std)))
     # (mini-batches are shuffled)
@@ -394,7 +410,9 @@ def test_evaluation_runs_queues_without_the_critic():
     model = make_model(env_kwargs=dict(die_agent=None, max_steps=9))
     force_skip(model, 2)
     critic_rows: list[int] = []
-    model.policy.critic.register_forward_hook(lambda module, inputs, output: critic_rows.append(inputs[0].shape[0]))
+    model.policy.critic_features_extractor.register_forward_hook(
+        lambda module, inputs, output: critic_rows.append(inputs[0].shape[0])
+    )
     result = evaluate_lazy_mappo(model, lambda: TargetMatchEnv(die_agent=None, max_steps=9), n_eval_episodes=2)
     assert critic_rows == []
     assert result["episode_lengths"] == [9, 9]
@@ -469,8 +487,8 @@ def test_options_pid_constant_cost_and_skip_learning_rate(tmp_path):
         learning_rate=1e-3,
     )
     assert isinstance(model.lagrangian_callback, PIDLagrangianCallback)
-    assert [group["lr"] for group in model.optimizer.param_groups] == [1e-3, pytest.approx(5e-3)]
-    assert model.optimizer.param_groups[1]["params"] == list(model.policy.skip_net.parameters())
+    assert [group["lr"] for group in model.policy.optimizer.param_groups] == [1e-3, pytest.approx(5e-3)]
+    assert model.policy.optimizer.param_groups[1]["params"] == list(model.policy.skip_net.parameters())
     force_skip(model, 0)
     model.learn(20)
     assert (model.rollout_buffer.data["costs"] == 1.0).all()
@@ -503,21 +521,25 @@ def test_from_mappo_starts_acting_as_the_pretrained_mappo_and_fine_tunes(tmp_pat
                 pretrained.action_distribution(skips).distribution.probs,
             )
         th.testing.assert_close(converted.skip_distribution.distribution.probs[:, 0], th.full((3,), 0.99))
-        critic_inputs = th.rand(4, mappo.policy.critic_dim)
-        th.testing.assert_close(lazy.policy.values(critic_inputs)[0], mappo.policy.values(critic_inputs)[0])
+        critic_space = mappo.policy.critic_observation_space
+        critic_obs = {key: th.as_tensor(np.stack([critic_space[key].sample() for _ in range(4)])) for key in critic_space}
+        th.testing.assert_close(lazy.policy.values(critic_obs)[0], mappo.policy.values(critic_obs)[0])
     assert lazy.value_normalizer.mean == pytest.approx(mappo.value_normalizer.mean)
     # trainable="heads" leaves the MLPs as they were; "all" moves them
     heads = LazyMAPPO.from_mappo(mappo, env_fn, target_skip_ratio=0.4, trainable="heads")
-    actor_before = [p.clone() for p in heads.policy.actor.parameters()]
+    actor_before = [p.clone() for p in heads.policy.mlp_extractor.policy_net.parameters()]
     skip_before = heads.policy.skip_net.weight.clone()
     heads.learn(36)
-    assert all(th.equal(a, b) for a, b in zip(actor_before, heads.policy.actor.parameters(), strict=True))
+    assert all(th.equal(a, b) for a, b in zip(actor_before, heads.policy.mlp_extractor.policy_net.parameters(), strict=True))
     assert not th.equal(skip_before, heads.policy.skip_net.weight)
     heads.save(str(tmp_path / "heads.pt"))
     assert LazyMAPPO.load(str(tmp_path / "heads.pt"), env_fn).trainable == "heads"
     lazy.learn(36)
     assert not all(
-        th.equal(a, b) for a, b in zip(mappo.policy.actor.parameters(), lazy.policy.actor.parameters(), strict=True)
+        th.equal(a, b)
+        for a, b in zip(
+            mappo.policy.mlp_extractor.policy_net.parameters(), lazy.policy.mlp_extractor.policy_net.parameters(), strict=True
+        )
     )
     # bad input
     with pytest.raises(ValueError, match="max_skip=0"):

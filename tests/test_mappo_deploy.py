@@ -15,7 +15,9 @@ def test_evaluate_lazy_policy_takes_a_lazy_mappo_and_a_parallel_env_factory():
     model = make_model(env_kwargs=dict(die_agent="agent_2", die_step=4, max_steps=9))
     force_skip(model, 2)
     actor_rows: list[int] = []
-    model.policy.actor.register_forward_hook(lambda module, inputs, output: actor_rows.append(inputs[0].shape[0]))
+    model.policy.mlp_extractor.policy_net.register_forward_hook(
+        lambda module, inputs, output: actor_rows.append(inputs[0].shape[0])
+    )
     result = evaluate_lazy_policy(
         model, lambda: TargetMatchEnv(die_agent="agent_2", die_step=4, max_steps=9), n_eval_episodes=2
     )
@@ -47,7 +49,8 @@ def test_actor_flops_count_the_skip_and_action_heads_but_not_the_critic():
     assert count_actor_flops(model) == expected
     counter = FlopCounterMode(display=False)
     with th.no_grad(), counter:
-        model.policy.values(th.zeros((1, model.policy.critic_dim)))
+        critic_space = model.policy.critic_observation_space
+        model.policy.values({key: th.zeros((1, *critic_space[key].shape)) for key in critic_space})
     assert counter.get_total_flops() > 0  # the critic has FLOPs of its own, left out of the count above
 
 

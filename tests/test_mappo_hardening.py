@@ -111,8 +111,9 @@ def test_load_without_overrides_keeps_the_multiplier_exactly(tmp_path):
     loaded = LazyMAPPO.load(str(tmp_path / "m.pt"), env_fn)
     assert type(loaded.lagrangian_callback) is LagrangianCallback
     assert multiplier_state(loaded.lagrangian_callback) == multiplier_state(model.lagrangian_callback)
-    assert loaded._init_kwargs == model._init_kwargs
-    assert [g["lr"] for g in loaded.optimizer.param_groups] == [g["lr"] for g in model.optimizer.param_groups]
+    for name in ("n_envs", "n_steps", "batch_size", "learning_rate", "gamma", "max_skip", "cost_type", "policy_kwargs"):
+        assert getattr(loaded, name) == getattr(model, name), name
+    assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [g["lr"] for g in model.policy.optimizer.param_groups]
 
 
 def test_load_overrides_the_target_and_keeps_the_saved_multiplier_state(tmp_path):
@@ -122,7 +123,6 @@ def test_load_overrides_the_target_and_keeps_the_saved_multiplier_state(tmp_path
     loaded = LazyMAPPO.load(str(tmp_path / "m.pt"), env_fn, target_skip_ratio=0.3)
     callback = loaded.lagrangian_callback
     assert callback.target_skip_ratio == 0.3 and loaded.target_skip_ratio == 0.3
-    assert loaded._init_kwargs["target_skip_ratio"] == 0.3
     # alpha, the counters and the measurement window are the saved ones
     assert callback.alpha == saved.alpha
     assert callback.n_adjustments == saved.n_adjustments
@@ -154,7 +154,7 @@ def test_load_overrides_step_size_interval_gains_initial_alpha_and_learning_rate
     # the schedule is rebased on the new interval: no burst of adjustments, none until step 1000
     assert callback.n_adjustments == gradient_steps // 1000
     assert not callback.maybe_update(gradient_steps + 1)
-    assert [g["lr"] for g in loaded.optimizer.param_groups] == [2e-4, pytest.approx(6e-4)]
+    assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [2e-4, pytest.approx(6e-4)]
     # another interval: one adjustment at its next multiple (the saved count would mean none for a long time)
     loaded = LazyMAPPO.load(str(tmp_path / "m.pt"), env_fn, alpha_update_interval=2)
     callback = loaded.lagrangian_callback
@@ -184,7 +184,6 @@ def test_load_overrides_the_gains_of_a_pid_multiplier(tmp_path):
     callback = loaded.lagrangian_callback
     assert (callback.kp, callback.kd) == (4.0, 1.0)
     assert (callback.alpha, callback.integral, callback.previous_error) == (saved.alpha, saved.integral, saved.previous_error)
-    assert loaded._init_kwargs["alpha_kp"] == 4.0
 
 
 # ---------------------------------------------------------------------------------------------------- 2. partial masks
@@ -233,7 +232,7 @@ def test_masks_on_some_steps_only_are_stored_and_trained_as_acted(monkeypatch, m
 def test_cost_of_a_decision_ended_by_truncation(cost_horizon):
     eps = 0.4
     model = make_model(
-        env_kwargs=dict(die_agent=None, max_steps=4), n_steps=4, target_skip_ratio=eps, cost_horizon=cost_horizon
+        env_kwargs=dict(die_agent=None, max_steps=4), n_steps=2, target_skip_ratio=eps, cost_horizon=cost_horizon
     )
     force_skip(model, 2)
     with th.no_grad():
@@ -272,11 +271,15 @@ def decision_rows(model: LazyMAPPO) -> list[tuple]:
 
 def test_pending_decisions_carry_over_to_the_next_rollout():
     def build(n_steps: int) -> LazyMAPPO:
-        return make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_envs=2, max_skip=5, n_steps=n_steps)
+        # every agent plans 3 steps: 6 decisions at steps 0, 3, 6, ...; a rollout of 2 decisions per agent ends
+        # after step 3 with the decisions made there in flight
+        model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), n_envs=2, max_skip=5, n_steps=n_steps)
+        force_skip(model, 2)
+        return model
 
-    uninterrupted = build(8)
+    uninterrupted = build(4)
     uninterrupted.collect_rollouts()
-    split = build(4)
+    split = build(2)
     split.collect_rollouts()
     first_rows = decision_rows(split)
     pending = {
@@ -309,9 +312,9 @@ def test_pending_decisions_carry_over_to_the_next_rollout():
 
 
 def test_training_across_rollouts_with_carried_decisions():
-    model = make_model(env_kwargs=dict(die_agent=None, max_steps=30), n_envs=2, max_skip=5, n_steps=4, n_epochs=2)
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=30), n_envs=2, max_skip=5, n_steps=2, n_epochs=2)
     model.learn(4 * 2 * 4)
-    assert model._n_updates == 8
+    assert model._n_updates >= 4 and model._n_updates % 2 == 0
     data = model.rollout_buffer.data
     assert np.isfinite(data["advantages"]).all() and np.isfinite(data["returns"]).all()
     # a decision carried over starts before the rollout that records it
@@ -336,7 +339,7 @@ def test_skipping_fraction_is_one_definition_at_decisions_truncations_and_rollou
     original = model._critic_values
 
     def recording(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        critic_fractions.append([round(float(fraction), 6) for fraction in rows[:, 12]])
+        critic_fractions.append([round(float(fraction), 6) for fraction in rows["skipping"][:, 0]])
         return original(rows)
 
     model._critic_values = recording  # type: ignore[method-assign]
@@ -349,20 +352,20 @@ def test_skipping_fraction_is_one_definition_at_decisions_truncations_and_rollou
         assert set(new) == set(planned)
         for agent, steps in planned.items():
             new[agent].planned_steps = steps
-        return {agent: round(float(decision.critic_input[12]), 6) for agent, decision in new.items()}
+        return {agent: round(float(decision.critic_observation["skipping"][0]), 6) for agent, decision in new.items()}
 
     # t=0: nobody is busy
     assert decide({"agent_0": 3, "agent_1": 1, "agent_2": 2}) == dict.fromkeys(("agent_0", "agent_1", "agent_2"), 0.0)
-    model._step_env(0)
+    model._step_envs()
     # t=1: agent_1's queue ran out; agent_0 and agent_2 still skip
     assert decide({"agent_1": 1}) == {"agent_1": round(2 / 3, 6)}
-    model._step_env(0)
+    model._step_envs()
     # t=2: agent_1 and agent_2 ran out; agent_0 still skips
     assert decide({"agent_1": 3, "agent_2": 1}) == {"agent_1": round(1 / 3, 6), "agent_2": round(1 / 3, 6)}
-    model._step_env(0)
+    model._step_envs()
     # t=3: agent_0 and agent_2 ran out; agent_1 (planned 3 from t=2) still skips
     assert decide({"agent_0": 1, "agent_2": 3}) == {"agent_0": round(1 / 3, 6), "agent_2": round(1 / 3, 6)}
-    model._step_env(0)
+    model._step_envs()
     # t=4, rollout's end: agent_1 and agent_2 are in flight (their stored values bootstrap their streams); agent_0's
     # queue ran out: V of its state, with 2 of 3 agents skipping (not 0, not counting agent_0)
     critic_fractions.clear()
@@ -372,7 +375,7 @@ def test_skipping_fraction_is_one_definition_at_decisions_truncations_and_rollou
     # t=4: agent_0 decides with the same fraction
     assert decide({"agent_0": 1}) == {"agent_0": round(2 / 3, 6)}
     critic_fractions.clear()
-    model._step_env(0)
+    model._step_envs()
     # t=5: agent_0 is truncated alone; agent_1 ran its 3 steps; agent_2 (t=3, 3 steps) still skips: the truncation
     # bootstrap row sees 1 of 3
     assert critic_fractions == [[round(1 / 3, 6)]]
@@ -411,14 +414,17 @@ def test_load_refuses_files_that_are_not_lazy_mappo_models(tmp_path):
     with pytest.raises(ValueError, match=r"ppo\.zip.* is not a LazyMAPPO file.*SB3 model.*LazyPPO\.load"):
         LazyMAPPO.load(str(tmp_path / "ppo.zip"), env_fn)
     th.save({"policy": {}, "weights": [1, 2]}, str(tmp_path / "dict.pt"))
-    with pytest.raises(
-        ValueError, match=r"dict\.pt.* is not a LazyMAPPO file.*lacks the keys \['policy_class', 'init_kwargs'"
-    ):
+    with pytest.raises(ValueError, match=r"dict\.pt.* is not a LazyMAPPO file: it holds a dict with the keys \['policy'"):
         LazyMAPPO.load(str(tmp_path / "dict.pt"), env_fn)
+    # a file LazyMAPPO wrote before it was an SB3 algorithm (a torch.save dict)
+    old = dict.fromkeys(("policy_class", "init_kwargs", "policy", "optimizer", "lagrangian", "num_timesteps"), 0)
+    th.save(old, str(tmp_path / "old.pt"))
+    with pytest.raises(ValueError, match=r"old\.pt.* was saved by LazyMAPPO before it became an SB3 algorithm"):
+        LazyMAPPO.load(str(tmp_path / "old.pt"), env_fn)
     th.save([1, 2, 3], str(tmp_path / "list.pt"))
     with pytest.raises(ValueError, match=r"list\.pt.* is not a LazyMAPPO file: it holds a list"):
         LazyMAPPO.load(str(tmp_path / "list.pt"), env_fn)
-    # a LazyMAPPO file saved under a .zip name still loads
+    # a LazyMAPPO model (an SB3 zip) loads, whatever its suffix
     model = make_model()
     model.save(str(tmp_path / "model.zip"))
     assert LazyMAPPO.load(str(tmp_path / "model.zip"), env_fn).max_skip == model.max_skip

@@ -143,6 +143,25 @@ class LazyAlgorithmMixin:
             **options,
         )
 
+    def _build_lazy_optimizer(self) -> None:
+        """
+        Replace the policy's optimiser by one over the parameters ``trainable`` leaves trainable, in the two groups
+        of :func:`lazy_parameter_groups` (the skip head at ``skip_lr_scale`` times the learning rate). The algorithm
+        provides ``skip_lr_scale`` and SB3's ``lr_schedule``.
+        """
+        policy = self.policy
+        groups = lazy_parameter_groups(policy, self.trainable, self.skip_lr_scale)  # type: ignore[attr-defined]
+        learning_rate = self.lr_schedule(1)  # type: ignore[attr-defined]
+        policy.optimizer = policy.optimizer_class(groups, lr=learning_rate, **policy.optimizer_kwargs)
+        set_learning_rate(policy.optimizer, learning_rate)
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        """Set the scheduled learning rate, times ``skip_lr_scale`` for the skip head's parameter group."""
+        learning_rate = self.lr_schedule(self._current_progress_remaining)  # type: ignore[attr-defined]
+        self.logger.record("train/learning_rate", learning_rate)  # type: ignore[attr-defined]
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            set_learning_rate(optimizer, learning_rate)
+
     def _record_lazyact(self, primitive_steps: np.ndarray, cost_value_losses: list[float]) -> None:
         record_lazyact(
             self.logger,  # type: ignore[attr-defined]

@@ -11,7 +11,7 @@ from sb3_lazyact.common.buffers import semi_mdp_gae
 
 class MAPPOSamples(NamedTuple):
     observations: th.Tensor
-    critic_inputs: th.Tensor
+    critic_observations: dict[str, th.Tensor]
     actions: th.Tensor
     masks: th.Tensor | None
     old_values: th.Tensor
@@ -53,10 +53,11 @@ class MAPPODecisionBuffer:
     queue empties at its own primitive steps), so decisions are stored as flat lists tagged with their stream;
     :meth:`compute_returns_and_advantage` runs :func:`sb3_lazyact.common.buffers.semi_mdp_gae` on each stream.
 
-    A decision holds the actor input, the critic input, the flat action ``[k, *a]``, both log-probability factors,
-    V and C (real, not normalised, values) at the decision state, the reward ``sum_i gamma^i r_i`` over its n
-    primitive steps (plus ``gamma^n V(s_end)`` if the episode was truncated), its cost, ``gamma^n`` and n,
-    whether it ended the agent's episode (``done``) and whether it started one (``episode_start``).
+    A decision holds the actor input (in the networks' layout and dtype, e.g. uint8 images), the critic observation
+    (a dict, see :func:`sb3_lazyact.mappo.policies.critic_observation_space`), the flat action ``[k, *a]``, both
+    log-probability factors, V and C (real, not normalised, values) at the decision state, the reward
+    ``sum_i gamma^i r_i`` over its n primitive steps (plus ``gamma^n V(s_end)`` if the episode was truncated), its
+    cost, ``gamma^n`` and n, whether it ended the agent's episode (``done``) and whether it started one (``episode_start``).
 
     A decision is stored when it finishes, which can be a later rollout than the one it started in (pending
     decisions carry over from one rollout to the next, see :class:`sb3_lazyact.mappo.LazyMAPPO`); a stream's
@@ -70,7 +71,7 @@ class MAPPODecisionBuffer:
 
     _fields = (
         "observations",
-        "critic_inputs",
+        "critic_observations",
         "actions",
         "masks",
         "values",
@@ -98,6 +99,7 @@ class MAPPODecisionBuffer:
         """Empty the buffer."""
         self._rows: dict[str, list] = {name: [] for name in self._fields}
         self.data: dict[str, np.ndarray] = {}
+        self.critic_data: dict[str, np.ndarray] = {}
         self.last_values: dict[tuple[int, int], tuple[float, float]] = {}
 
     def __len__(self) -> int:
@@ -107,7 +109,7 @@ class MAPPODecisionBuffer:
         self,
         *,
         observation: np.ndarray,
-        critic_input: np.ndarray,
+        critic_observation: dict[str, np.ndarray],
         action: np.ndarray,
         mask: np.ndarray | None,
         value: float,
@@ -126,7 +128,7 @@ class MAPPODecisionBuffer:
         """Store one finished decision (see the class docstring for the fields)."""
         row = dict(
             observations=observation,
-            critic_inputs=critic_input,
+            critic_observations=critic_observation,
             actions=action,
             masks=mask,
             values=value,
@@ -164,13 +166,14 @@ class MAPPODecisionBuffer:
         rows = self._rows
         data: dict[str, np.ndarray] = {}
         for name in self._fields:
-            if name == "masks":
+            if name in ("masks", "critic_observations", "observations"):
                 continue
             data[name] = np.asarray(rows[name])
         for name in ("values", "cost_values", "skip_log_probs", "action_log_probs", "rewards", "costs", "discounts"):
             data[name] = data[name].astype(np.float32)
-        data["observations"] = data["observations"].astype(np.float32).reshape(len(data["rewards"]), -1)
-        data["critic_inputs"] = data["critic_inputs"].astype(np.float32).reshape(len(data["rewards"]), -1)
+        data["observations"] = np.stack(rows["observations"]) if rows["observations"] else np.zeros((0, 1), np.float32)
+        critic_rows = rows["critic_observations"]
+        self.critic_data = {key: np.stack([row[key] for row in critic_rows]) for key in critic_rows[0]} if critic_rows else {}
         data["actions"] = data["actions"].reshape(len(data["rewards"]), -1)
         masks = stack_masks(rows["masks"])
         if masks is not None:
@@ -247,7 +250,7 @@ class MAPPODecisionBuffer:
             masks = tensor(data["masks"]) if "masks" in data else None
             yield MAPPOSamples(
                 observations=tensor(data["observations"]),
-                critic_inputs=tensor(data["critic_inputs"]),
+                critic_observations={key: tensor(array) for key, array in self.critic_data.items()},
                 actions=tensor(data["actions"]),
                 masks=masks,
                 old_values=tensor(values.astype(np.float32)),

@@ -20,14 +20,14 @@ from sb3_lazyact.mappo.vec_env import ParallelEnvPool
 
 def count_actor_flops(model: LazyMAPPO) -> int:
     """
-    FLOPs of one agent's deterministic deployment forward (:meth:`LazyMAPPOPolicy.decide`: actor MLP, skip head and
-    action head; the critic excluded),
+    FLOPs of one agent's deterministic deployment forward (:meth:`LazyMAPPOPolicy.decide`: features extractor, actor
+    MLP, skip head and action head; the critic excluded),
     counted by ``torch.utils.flop_counter``.
 
     :param model: A LazyMAPPO model
     :return: FLOPs per inference (one agent's decision)
     """
-    observation = th.zeros((1, model.env.obs_dim), dtype=th.float32, device=model.device)
+    observation = th.zeros((1, *model.observation_space.shape), dtype=th.float32, device=model.device)
     counter = FlopCounterMode(display=False)
     with th.no_grad(), counter:
         model.policy.decide(observation, None, deterministic=True)
@@ -123,7 +123,7 @@ def evaluate_lazy_mappo(
             _, rewards, terminations, truncations, _ = pool.step(0, {agent: queues[agent][0] for agent in alive})
             length += 1
             agent_steps += len(alive)
-            present = set(pool.envs[0].agents)
+            present = pool.present[0]
             for agent in alive:
                 total_reward += float(rewards.get(agent, 0.0))
                 env_action, remaining, steps = queues[agent]

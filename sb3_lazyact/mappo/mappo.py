@@ -1,43 +1,48 @@
 """LazyMAPPO: parameter-shared MAPPO whose agents learn when they may skip running their network."""
 
+import inspect
 import os
-import time
 import zipfile
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.logger import Logger, configure
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import explained_variance, safe_mean
-from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_lazyact.common.lagrangian import LagrangianCallback, PIDLagrangianCallback, make_lagrangian_callback
 from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
-from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
+from sb3_lazyact.common.training import LazyAlgorithmMixin, set_learning_rate
 from sb3_lazyact.common.validation import (
     check_finite_step,
     check_int_at_least,
     check_lazy_settings,
     check_ppo_arguments,
 )
-from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, decode_inner_action
+from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, composite_action_space, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
-from sb3_lazyact.mappo.policies import LazyMAPPOPolicy
-from sb3_lazyact.mappo.vec_env import ParallelEnvPool, check_env_fn
+from sb3_lazyact.mappo.policies import CnnPolicy, LazyMAPPOPolicy, MlpPolicy, critic_observation_space
+from sb3_lazyact.mappo.supersuit_compat import is_supersuit_vec_env
+from sb3_lazyact.mappo.vec_env import BaseParallelEnvPool, check_env_fn, make_env_pool
 
 SelfLazyMAPPO = TypeVar("SelfLazyMAPPO", bound="LazyMAPPO")
 
 # Arguments a fine-tuned model takes over from the MAPPO it starts from (from_mappo), unless overridden
 INHERITED_ARGUMENTS = (
     "n_envs",
+    "num_workers",
     "learning_rate",
     "n_steps",
     "batch_size",
@@ -54,68 +59,25 @@ INHERITED_ARGUMENTS = (
     "seed",
 )
 
-# What LazyMAPPO.save writes ("spaces" is optional: files from before it was added lack it)
-SAVED_KEYS = (
-    "policy_class",
-    "init_kwargs",
-    "policy",
-    "optimizer",
-    "lagrangian",
-    "value_normalizer",
+# What a LazyMAPPO zip restores besides the constructor arguments and the weights: the counters and statistics
+RESTORED_STATE = (
     "num_timesteps",
-    "num_decisions",
-    "n_gradient_steps",
-    "n_updates",
+    "_num_decisions",
+    "_n_gradient_steps",
+    "_n_updates",
+    "value_normalizer",
+    "ep_info_buffer",
+    "ep_success_buffer",
+    "_episode_num",
+    "_current_progress_remaining",
 )
+
+# The keys of the torch.save dict that LazyMAPPO wrote before it was an SB3 algorithm
+PRE_SB3_SAVED_KEYS = ("policy_class", "init_kwargs", "policy", "optimizer", "lagrangian", "num_timesteps")
 
 # Attributes of a saved multiplier that are settings (constructor arguments), not state: on load, arguments given
 # to LazyMAPPO.load override them while alpha, the counters and the measurement window are restored
 MULTIPLIER_SETTINGS = ("target_skip_ratio", "alpha_lr", "update_interval", "kp", "kd")
-
-
-def read_saved_model(path: str, device: th.device | str = "cpu") -> dict[str, Any]:
-    """
-    Read what :meth:`LazyMAPPO.save` wrote, refusing anything else with an error that says what the file is.
-
-    :param path: File path
-    :param device: Torch device to map the tensors to
-    :return: The saved dict
-    :raises FileNotFoundError: if there is no file at ``path``
-    :raises ValueError: if the file is not a LazyMAPPO file (an SB3 zip such as a LazyPPO model, a file
-        ``torch.load`` cannot read, or a dict without LazyMAPPO's keys)
-    """
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no LazyMAPPO file at {path!r}: give the path that LazyMAPPO.save(path) wrote")
-    if zipfile.is_zipfile(path):
-        with zipfile.ZipFile(path) as archive:
-            names = set(archive.namelist())
-        if "data" in names and ("policy.pth" in names or "_stable_baselines3_version" in names):
-            raise ValueError(
-                f"{path!r} is not a LazyMAPPO file: it looks like an SB3 model zip (e.g. a LazyPPO model saved with "
-                "model.save); load it with LazyPPO.load(path) (or the SB3 class that saved it), and LazyMAPPO models "
-                "with LazyMAPPO.load"
-            )
-    try:
-        data = th.load(path, map_location=device, weights_only=False)
-    except OSError:
-        raise
-    except Exception as error:
-        raise ValueError(
-            f"{path!r} is not a LazyMAPPO file (LazyMAPPO.save writes a torch.save dict): torch.load failed with "
-            f"{type(error).__name__}: {error}"
-        ) from error
-    if not isinstance(data, dict):
-        raise ValueError(
-            f"{path!r} is not a LazyMAPPO file: it holds a {type(data).__name__}, LazyMAPPO.save writes a dict with "
-            f"the keys {list(SAVED_KEYS)}"
-        )
-    missing = [key for key in SAVED_KEYS if key not in data]
-    if missing:
-        raise ValueError(
-            f"{path!r} is not a LazyMAPPO file: its dict lacks the keys {missing} (it has {sorted(map(str, data))}); "
-            "load a file written by LazyMAPPO.save"
-        )
-    return data
 
 
 def restore_multiplier_state(
@@ -159,12 +121,31 @@ def restore_multiplier_state(
             callback.integral = float(restart_alpha)
 
 
+def _refuse_pre_sb3_file(path: str) -> None:
+    # LazyMAPPO files from before it was an SB3 algorithm are torch.save dicts, not zips: say so
+    try:
+        data = th.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:
+        raise ValueError(
+            f"{path!r} is not a LazyMAPPO file (LazyMAPPO.save writes an SB3 model zip): it is not a zip, and "
+            f"torch.load failed with {type(error).__name__}: {error}"
+        ) from error
+    if isinstance(data, dict) and all(key in data for key in PRE_SB3_SAVED_KEYS):
+        raise ValueError(
+            f"{path!r} was saved by LazyMAPPO before it became an SB3 algorithm (a torch.save dict, sb3-lazyact 0.1.0 "
+            "before the SB3 zip format); its networks have another layout and it cannot be loaded now. Load it with "
+            "the sb3-lazyact version that saved it and retrain, or train a new model"
+        )
+    kind = type(data).__name__ if not isinstance(data, dict) else f"dict with the keys {sorted(map(str, data))}"
+    raise ValueError(f"{path!r} is not a LazyMAPPO file: it holds a {kind}; LazyMAPPO.save writes an SB3 model zip")
+
+
 @dataclass
 class PendingDecision:
     """An agent's decision whose action queue has not run out yet."""
 
     observation: np.ndarray
-    critic_input: np.ndarray
+    critic_observation: dict[str, np.ndarray]
     action: np.ndarray
     env_action: Any
     mask: np.ndarray | None
@@ -179,10 +160,12 @@ class PendingDecision:
     steps: int = 0
 
 
-class LazyMAPPO(LazyAlgorithmMixin):
+class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     """
     MAPPO (centralised critic, decentralised actors sharing their parameters) with LazyAct skip heads, on a
-    PettingZoo ParallelEnv with homogeneous agents.
+    PettingZoo ParallelEnv with homogeneous agents, as an SB3 ``OnPolicyAlgorithm``: SB3's callbacks, logger
+    (TensorBoard with ``tensorboard_log``), ``progress_bar``, ``save`` / ``load`` zips and
+    ``learn(reset_num_timesteps=False)`` apply.
 
     Each agent has its own action queue. At each primitive step only the agents whose queue is empty run the
     actor (one batched forward over all of them, across envs); a decision ``(k, a)`` fills the agent's queue
@@ -195,37 +178,44 @@ class LazyMAPPO(LazyAlgorithmMixin):
     alpha follows :class:`sb3_lazyact.LagrangianCallback` (once per ``alpha_update_interval`` gradient steps).
     ``max_skip=0`` is plain MAPPO with the same code.
 
-    Environments: ``env_fn`` is called ``n_envs`` times and the copies are stepped in a loop by
-    :class:`sb3_lazyact.mappo.vec_env.ParallelEnvPool`. SuperSuit's ``MarkovVectorEnv`` is not used: it makes
-    every agent act at every step (agents here decide at different primitive steps), never flags truncation (so
-    max_cycles could not be bootstrapped) and with ``black_death_v3`` its episodes do not end (SuperSuit 3.11).
-    Here truncation is bootstrapped with ``gamma^n V(s_end)``; an agent that terminates (dies) mid-episode
-    makes no decision after its last one (which ends with ``done``), so it is masked out of every loss, and its
-    slot of the fallback global state is zero; an env is reset when all its agents are done. Agents that
-    *appear* mid-episode are not supported (a ``RuntimeError`` says so).
+    Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
+    (:class:`sb3_lazyact.mappo.vec_env.ParallelEnvPool`) or, with ``num_workers``, in worker processes
+    (:class:`sb3_lazyact.mappo.vec_env.SubprocParallelEnvPool`). SuperSuit's preprocessing wrappers on the
+    ParallelEnv are welcome (``black_death_v3`` is corrected, see :mod:`sb3_lazyact.mappo.supersuit_compat`);
+    SuperSuit's vectorised env (``concat_vec_envs_v1`` of ``pettingzoo_env_to_vec_env_v1``, in-process) may be
+    given as ``env_fn`` and is taken apart into its ParallelEnv copies, because its ``MarkovVectorEnv`` makes every
+    agent act at every step and loses truncation. Truncation is bootstrapped with ``gamma^n V(s_end)``; an agent
+    that terminates (dies) mid-episode makes no decision after its last one (which ends with ``done``), so it is
+    masked out of every loss, and its slot of the fallback global state is zero; an env is reset when all its
+    agents are done. Agents that *appear* mid-episode are not supported (a ``RuntimeError`` says so).
 
-    Centralised critic input, per agent: ``[agent observation, global state, skipping fraction, onehot(agent) if
-    use_agent_id]``; the global state is ``env.state()`` where the env has one, else all agents' observations
-    concatenated in ``possible_agents`` order (zeros for dead agents). The skipping fraction is the fraction of the
+    Centralised critic observation, per agent (a ``Dict``, see
+    :func:`sb3_lazyact.mappo.policies.critic_observation_space`): the agent's observation, the global state,
+    the skipping fraction and, with ``use_agent_id``, the agent's one-hot id. The global state is ``env.state()``
+    where the env has one, else all agents' observations stacked in ``possible_agents`` order (images along the
+    channel axis; zeros for dead agents). Images reach the networks channel-first (see
+    :func:`sb3_lazyact.mappo.vec_env.network_layout`). The skipping fraction is the fraction of the
     env's possible agents whose action queue is non-empty at the primitive step at which the row is evaluated,
     counted before this step's deciders choose (a queue that ran out, was cut by a mask or ended with its agent's
     episode does not count); the same definition serves the rows of decisions, of truncation bootstraps and of
     the rollout's end. Value normalisation (``normalize_value``, MAPPO's ValueNorm) keeps a running mean / std of
     the reward returns and trains V on normalised targets.
 
-    Units: ``total_timesteps`` and ``num_timesteps`` count primitive steps of the vectorised env (one step of
-    each env copy counts 1, whatever its number of agents); ``n_steps`` is the rollout length in primitive
-    steps per env. ``num_decisions`` counts agent decisions (actor inference rows). Decisions still pending at
-    the end of a rollout are not cut: their queues carry over into the next rollout, as in deployment, and each
-    is recorded (with the log-probabilities and values of the policy that made it) in the rollout in which it
-    finishes. A rollout's GAE bootstraps each live agent's stream with the value of the start state of its next
+    Units (as in :class:`sb3_lazyact.LazyPPO`): ``total_timesteps`` and ``num_timesteps`` count primitive steps of
+    the vectorised env (one step of each env copy counts 1, whatever its number of agents); ``n_steps`` counts
+    decisions: a rollout runs primitive steps until ``n_steps`` decisions per agent of each env copy
+    (``n_steps * n_envs * n_agents`` actor rows) have been made. ``num_decisions`` counts agent decisions (actor
+    inference rows). Callbacks' ``_on_step`` runs once per primitive step of the vectorised env. Decisions still
+    pending at the end of a rollout are not cut: their queues carry over into the next rollout, as in deployment,
+    and each is recorded (with the log-probabilities and values of the policy that made it) in the rollout in which
+    it finishes. A rollout's GAE bootstraps each live agent's stream with the value of the start state of its next
     decision: the stored V and C of the decision in flight if there is one, else V and C of the state the agent
-    stands in. A decision is thus recorded with fewer steps than it planned only when its episode ends or a mask
-    rules its action out. ``rollout/ep_rew_mean`` is the episode reward summed over the agents.
+    stands in. ``rollout/ep_rew_mean`` is the episode reward summed over the agents.
 
-    :param policy: ``"MlpPolicy"`` or a :class:`sb3_lazyact.mappo.policies.LazyMAPPOPolicy` subclass
-    :param env_fn: Returns a new PettingZoo ParallelEnv
+    :param policy: ``"MlpPolicy"``, ``"CnnPolicy"`` or a :class:`sb3_lazyact.mappo.policies.LazyMAPPOPolicy` subclass
+    :param env_fn: Returns a new PettingZoo ParallelEnv (or: a SuperSuit vectorised env, see above)
     :param n_envs: Number of env copies
+    :param num_workers: Worker processes stepping the copies (0: in this process)
     :param max_skip: K, the largest skip length
     :param target_skip_ratio: eps, in ``[0, K / (K + 1))``; 0 keeps alpha at 0
     :param cost_type: ``"ratio"``: cost ``1 - (1 - eps) * n`` per decision; ``"constant"``: 1 per decision
@@ -237,9 +227,9 @@ class LazyMAPPO(LazyAlgorithmMixin):
     :param alpha_kp: Proportional gain; ``alpha_kp`` or ``alpha_kd`` > 0 makes the multiplier a PID Lagrangian
         (:class:`sb3_lazyact.common.lagrangian.PIDLagrangianCallback`, integral gain ``alpha_lr``)
     :param alpha_kd: Derivative gain of the PID Lagrangian
-    :param learning_rate: Adam learning rate
+    :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
-    :param n_steps: Primitive steps per env per rollout
+    :param n_steps: Decisions per agent of each env copy per rollout
     :param batch_size: Decisions per mini-batch
     :param n_epochs: Epochs per rollout
     :param gamma: Discount per primitive step
@@ -252,20 +242,30 @@ class LazyMAPPO(LazyAlgorithmMixin):
     :param max_grad_norm: Gradient clipping
     :param normalize_value: Value normalisation of the reward critic
     :param normalize_advantage: Normalise advantages per mini-batch
-    :param use_agent_id: Append the agent's one-hot id to the critic input
+    :param use_agent_id: Give the critic the agent's one-hot id
     :param trainable: ``"all"`` trains every parameter; ``"heads"`` (for fine-tuning, see :meth:`from_mappo`) only
         the last layers: ``skip_net``, ``action_net`` (and ``log_std``), ``value_net`` and ``cost_value_net``
-    :param policy_kwargs: Extra arguments of the policy (``net_arch``, ``activation_fn``, ``initial_no_skip_prob``, ...)
+    :param stats_window_size: Episodes averaged in ``rollout/ep_rew_mean`` and ``rollout/ep_len_mean``
+    :param tensorboard_log: TensorBoard log folder (None: no TensorBoard)
+    :param policy_kwargs: Arguments of the policy, as in SB3 (``net_arch``, ``activation_fn``,
+        ``features_extractor_class``, ``critic_features_extractor_class``, ``initial_no_skip_prob``, ...)
     :param verbose: 1 logs to stdout
-    :param seed: Seed of torch, numpy and the first env resets
+    :param seed: Seed of torch, numpy and the first env resets (``seed + i`` for copy i)
     :param device: Torch device
+    :param _init_setup_model: Build the networks now (SB3's convention; ``load`` builds them later)
     """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy}
+    policy: LazyMAPPOPolicy  # type: ignore[assignment]
+    rollout_buffer: MAPPODecisionBuffer  # type: ignore[assignment]
+    env: BaseParallelEnvPool  # type: ignore[assignment]
 
     def __init__(
         self,
         policy: str | type[LazyMAPPOPolicy],
         env_fn: Callable[[], Any],
         n_envs: int = 8,
+        num_workers: int = 0,
         max_skip: int = 2,
         target_skip_ratio: float = 0.0,
         cost_type: str = "ratio",
@@ -275,7 +275,7 @@ class LazyMAPPO(LazyAlgorithmMixin):
         initial_alpha: float = 0.0,
         alpha_kp: float = 0.0,
         alpha_kd: float = 0.0,
-        learning_rate: float = 5e-4,
+        learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
         n_steps: int = 128,
         batch_size: int = 256,
@@ -292,121 +292,160 @@ class LazyMAPPO(LazyAlgorithmMixin):
         normalize_advantage: bool = True,
         use_agent_id: bool = False,
         trainable: str = "all",
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "cpu",
+        _init_setup_model: bool = True,
     ) -> None:
         # Every argument is checked before an env is built
-        check_env_fn(env_fn)
+        if not is_supersuit_vec_env(env_fn):
+            check_env_fn(env_fn)
         self.max_skip = check_max_skip(max_skip)
-        self.gamma = check_gamma(gamma)
+        check_gamma(gamma)
         check_int_at_least("n_envs", n_envs, 1, "env copies")
-        check_int_at_least("n_steps", n_steps, 1, "primitive steps per env per rollout")
+        check_int_at_least("num_workers", num_workers, 0, "worker processes; 0 steps the env copies in this process")
+        check_int_at_least("n_steps", n_steps, 1, "decisions per agent of each env copy per rollout")
         check_int_at_least("batch_size", batch_size, 2)
         check_ppo_arguments(
-            learning_rate, n_epochs, gae_lambda, clip_range, ent_coef, skip_ent_coef, vf_coef, cost_vf_coef, max_grad_norm
+            learning_rate if not callable(learning_rate) else learning_rate(1.0),
+            n_epochs,
+            gae_lambda,
+            clip_range,
+            ent_coef,
+            skip_ent_coef,
+            vf_coef,
+            cost_vf_coef,
+            max_grad_norm,
         )
+        if isinstance(policy, str) and policy not in self.policy_aliases:
+            raise ValueError(f"policy must be one of {sorted(self.policy_aliases)} or a LazyMAPPOPolicy class, got {policy!r}")
+        if not isinstance(policy, str) and not (isinstance(policy, type) and issubclass(policy, LazyMAPPOPolicy)):
+            raise TypeError(f"policy must be one of {sorted(self.policy_aliases)} or a LazyMAPPOPolicy class, got {policy!r}")
         self.lagrangian_callback = make_lagrangian_callback(
             target_skip_ratio, self.max_skip, alpha_lr, alpha_update_interval, initial_alpha, alpha_kp, alpha_kd
         )
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
-        if isinstance(policy, str):
-            if policy != "MlpPolicy":
-                raise ValueError(f"policy must be 'MlpPolicy' or a LazyMAPPOPolicy class, got {policy!r}")
-            policy_class: type[LazyMAPPOPolicy] = LazyMAPPOPolicy
-        elif isinstance(policy, type) and issubclass(policy, LazyMAPPOPolicy):
-            policy_class = policy
-        else:
-            raise TypeError(f"policy must be 'MlpPolicy' or a LazyMAPPOPolicy class, got {policy!r}")
-        self._init_kwargs = dict(
-            n_envs=n_envs,
-            max_skip=max_skip,
-            target_skip_ratio=target_skip_ratio,
-            alpha_lr=alpha_lr,
-            alpha_update_interval=alpha_update_interval,
-            initial_alpha=initial_alpha,
-            alpha_kp=alpha_kp,
-            alpha_kd=alpha_kd,
-            cost_type=cost_type,
-            cost_horizon=cost_horizon,
+        super().__init__(
+            policy=policy,  # type: ignore[arg-type]
+            env=None,
             learning_rate=learning_rate,
-            skip_lr_scale=skip_lr_scale,
             n_steps=n_steps,
-            batch_size=batch_size,
-            n_epochs=n_epochs,
             gamma=gamma,
             gae_lambda=gae_lambda,
-            clip_range=clip_range,
             ent_coef=ent_coef,
-            skip_ent_coef=skip_ent_coef,
             vf_coef=vf_coef,
-            cost_vf_coef=cost_vf_coef,
             max_grad_norm=max_grad_norm,
-            normalize_value=normalize_value,
-            normalize_advantage=normalize_advantage,
-            use_agent_id=use_agent_id,
-            trainable=trainable,
+            use_sde=False,
+            sde_sample_freq=-1,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
             policy_kwargs=policy_kwargs,
             verbose=verbose,
             seed=seed,
+            device=device,
+            _init_setup_model=False,
         )
-        self.policy_class = policy_class
+        self.env_fn = env_fn
         self.n_envs = n_envs
-        self.learning_rate = learning_rate
-        self.n_steps = n_steps
+        self.num_workers = num_workers
         self.batch_size = batch_size
         self.n_epochs = n_epochs
-        self.gae_lambda = gae_lambda
         self.clip_range = clip_range
-        self.ent_coef = ent_coef
         self.skip_ent_coef = skip_ent_coef
-        self.vf_coef = vf_coef
         self.cost_vf_coef = cost_vf_coef
-        self.max_grad_norm = max_grad_norm
         self.normalize_value = normalize_value
         self.normalize_advantage = normalize_advantage
-        self.verbose = verbose
-        self.seed = seed
-        self.device = th.device(device)
-        if seed is not None:
-            th.manual_seed(seed)
-            np.random.seed(seed)
-
-        self.env = ParallelEnvPool(env_fn, n_envs)
-        action_space = self.env.action_space
-        if not isinstance(action_space, (spaces.Discrete, spaces.MultiDiscrete, spaces.Box)):
-            raise ValueError(f"LazyMAPPO supports Discrete, MultiDiscrete and Box action spaces, got {action_space}")
-        self.policy = policy_class(
-            obs_dim=self.env.obs_dim,
-            state_dim=self.env.state_dim,
-            n_agents=self.env.n_agents,
-            action_space=action_space,
-            max_skip=self.max_skip,
-            use_agent_id=use_agent_id,
-            **(policy_kwargs or {}),
-        ).to(self.device)
-        # Freeze what ``trainable`` leaves out; the skip head learns at skip_lr_scale times the learning rate
-        self.optimizer = th.optim.Adam(
-            lazy_parameter_groups(self.policy, self.trainable, self.skip_lr_scale), lr=learning_rate, eps=1e-5
-        )
-        set_learning_rate(self.optimizer, learning_rate)
-        self.value_normalizer = RunningMeanStd(shape=())
-        self.rollout_buffer = MAPPODecisionBuffer(self.gamma, gae_lambda, self.device)
-        self.num_timesteps = 0
+        self.use_agent_id = use_agent_id
         self._num_decisions = 0
         self._n_gradient_steps = 0
-        self._n_updates = 0
-        self._pending: list[dict[str, PendingDecision]] = [{} for _ in range(n_envs)]
-        self._episode_start: list[dict[str, bool]] = [{} for _ in range(n_envs)]
-        self._env_time = np.zeros(n_envs, dtype=np.int64)
-        self._episode_returns = np.zeros(n_envs, dtype=np.float64)
-        self._episode_lengths = np.zeros(n_envs, dtype=np.int64)
-        self.ep_info_buffer: deque[dict[str, float]] = deque(maxlen=100)
+        self.value_normalizer = RunningMeanStd(shape=())
+        self.env = make_env_pool(env_fn, n_envs, num_workers)
+        raw_action_space = self.env.action_space
+        if not isinstance(raw_action_space, (spaces.Discrete, spaces.MultiDiscrete, spaces.Box)):
+            self.env.close()
+            raise ValueError(f"LazyMAPPO supports Discrete, MultiDiscrete and Box action spaces, got {raw_action_space}")
+        self.observation_space = self.env.actor_space
+        self.action_space = composite_action_space(raw_action_space, self.max_skip)
+        self.env_signature = self._space_signature()
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ model
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        critic_space = critic_observation_space(
+            self.env.actor_space, self.env.state_space, self.env.n_agents, self.use_agent_id
+        )
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            critic_observation_space=critic_space,
+            **self.policy_kwargs,
+        )
+        if not isinstance(self.policy, LazyMAPPOPolicy):
+            raise TypeError(f"policy must be a LazyMAPPOPolicy, got {type(self.policy).__name__}")
+        self.policy = self.policy.to(self.device)
+        self.policy.set_training_mode(False)
+        self._build_lazy_optimizer()
+        self.rollout_buffer = MAPPODecisionBuffer(self.gamma, self.gae_lambda, self.device)
+        # A model that is not trained through learn() (a direct collect_rollouts / train) logs nowhere
+        if getattr(self, "_logger", None) is None:
+            self._logger = configure(None, [])
+        if self.ep_info_buffer is None:
+            self.ep_info_buffer = deque(maxlen=self._stats_window_size)
+            self.ep_success_buffer = deque(maxlen=self._stats_window_size)
+        self._clear_env_state()
+
+    def _clear_env_state(self) -> None:
+        # Per-copy state of the envs (not saved: a loaded model resets its envs at its next rollout)
+        self._pending: list[dict[str, PendingDecision]] = [{} for _ in range(self.n_envs)]
+        self._episode_start: list[dict[str, bool]] = [{} for _ in range(self.n_envs)]
+        self._env_time = np.zeros(self.n_envs, dtype=np.int64)
+        self._episode_returns = np.zeros(self.n_envs, dtype=np.float64)
+        self._episode_lengths = np.zeros(self.n_envs, dtype=np.int64)
         self._needs_reset = True
-        self._logger: Logger | None = None
+
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "env_fn",
+            "_pending",
+            "_episode_start",
+            "_env_time",
+            "_episode_returns",
+            "_episode_lengths",
+            "_needs_reset",
+            "_last_obs",
+            "_last_episode_starts",
+            "_last_original_obs",
+        ]
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """
+        Seed python, numpy and torch, the action space, and the env copies' next reset (``seed + i`` for copy i),
+        as SB3's ``set_random_seed``.
+
+        :param seed: The seed (None: leave the generators as they are)
+        """
+        if seed is not None:
+            self.seed = seed
+        super().set_random_seed(seed)
+
+    def _space_signature(self) -> dict[str, Any]:
+        # What a saved model must find again in the env it is loaded with
+        return {
+            "obs_dim": self.env.obs_dim,
+            "state_dim": self.env.state_dim,
+            "n_agents": self.env.n_agents,
+            "action_space": repr(self.env.action_space),
+        }
 
     @classmethod
     def from_mappo(
@@ -423,14 +462,16 @@ class LazyMAPPO(LazyAlgorithmMixin):
         Build a LazyMAPPO from a MAPPO pre-trained without skipping (a LazyMAPPO with ``max_skip=0``, or the path it
         was saved to), ready for constrained fine-tuning.
 
-        The actor and critic MLPs, the reward and cost value heads, the value normaliser and the action head
-        (its weight on ``onehot(k)`` copied from the pre-trained ``k = 0`` column to every k, so the action does
-        not depend on k at first) are copied, so the new model acts as the MAPPO did. The skip head starts with
-        zero weights and a bias that picks ``k = 0`` with probability ``initial_no_skip_prob``. The optimiser and
-        the counters start afresh; ``num_timesteps`` counts the fine-tuning steps.
+        The actor's and the critic's features extractors and MLPs, the reward and cost value heads, the value
+        normaliser and the action head (its weight on ``onehot(k)`` copied from the pre-trained ``k = 0`` column to
+        every k, so the action does not depend on k at first) are copied, so the new model acts as the MAPPO did.
+        The skip head starts with zero weights and a bias that picks ``k = 0`` with probability
+        ``initial_no_skip_prob``. The optimiser and the counters start afresh; ``num_timesteps`` counts the
+        fine-tuning steps.
 
         Hyperparameters (``n_envs``, learning rate, rollout and PPO settings, ``normalize_value``, ``use_agent_id``,
-        ``seed``, ``policy_kwargs``) default to the MAPPO's; ``kwargs`` override them and pass any other argument.
+        ``seed``, ``policy_kwargs``, the policy class) default to the MAPPO's; ``kwargs`` override them and pass any
+        other argument.
 
         :param mappo_model: The pre-trained model (``max_skip=0``) or its path
         :param env_fn: Returns a new ParallelEnv (the kind the MAPPO was trained on)
@@ -441,20 +482,20 @@ class LazyMAPPO(LazyAlgorithmMixin):
         :return: The model
         """
         if isinstance(mappo_model, str) or hasattr(mappo_model, "__fspath__"):
-            mappo_model = LazyMAPPO.load(str(mappo_model), env_fn)
+            mappo_model = LazyMAPPO.load(os.fspath(mappo_model), env_fn)  # type: ignore[arg-type]
         if not isinstance(mappo_model, LazyMAPPO):
             raise TypeError(f"mappo_model must be a LazyMAPPO (or the path of one), got {type(mappo_model).__name__}")
         if mappo_model.max_skip != 0:
             raise ValueError(
                 f"mappo_model must be a MAPPO pre-trained without skipping (max_skip=0), got max_skip={mappo_model.max_skip}"
             )
-        arguments = {name: mappo_model._init_kwargs[name] for name in INHERITED_ARGUMENTS}
-        policy_kwargs = dict(mappo_model._init_kwargs.get("policy_kwargs") or {})
+        arguments = {name: getattr(mappo_model, name) for name in INHERITED_ARGUMENTS}
+        policy_kwargs = dict(mappo_model.policy_kwargs or {})
         policy_kwargs.update(kwargs.pop("policy_kwargs", None) or {})
         policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
         arguments.update(kwargs)
         model = cls(
-            mappo_model.policy_class,
+            mappo_model.policy_class,  # type: ignore[arg-type]
             env_fn,
             max_skip=max_skip,
             target_skip_ratio=target_skip_ratio,
@@ -463,12 +504,13 @@ class LazyMAPPO(LazyAlgorithmMixin):
             device=mappo_model.device,
             **arguments,
         )
-        pretrained_spaces, new_spaces = mappo_model._space_signature(), model._space_signature()
+        pretrained_spaces, new_spaces = mappo_model.env_signature, model.env_signature
         if pretrained_spaces != new_spaces:
+            model.env.close()
             raise ValueError(f"env mismatch: the MAPPO was trained with {pretrained_spaces}, env_fn gives {new_spaces}")
         source, target = mappo_model.policy, model.policy
         with th.no_grad():
-            for name in ("actor", "critic", "value_net", "cost_value_net"):
+            for name in ("features_extractor", "critic_features_extractor", "mlp_extractor", "value_net", "cost_value_net"):
                 getattr(target, name).load_state_dict(getattr(source, name).state_dict())
             latent_dim = source.action_net.in_features - 1
             target_net = target.action_net
@@ -482,20 +524,6 @@ class LazyMAPPO(LazyAlgorithmMixin):
         model.value_normalizer.count = mappo_model.value_normalizer.count
         return model
 
-    # ------------------------------------------------------------------ properties
-    @property
-    def logger(self) -> Logger:
-        """SB3 logger (stdout when ``verbose >= 1``, nothing otherwise, unless set with :meth:`set_logger`)."""
-        if self._logger is None:
-            self._logger = configure(None, ["stdout"] if self.verbose >= 1 else [])
-        return self._logger
-
-    def set_logger(self, logger: Logger) -> None:
-        """
-        :param logger: An SB3 logger, e.g. ``stable_baselines3.common.logger.configure(folder, ["csv"])``
-        """
-        self._logger = logger
-
     # ------------------------------------------------------------------ helpers
     def _value_scale(self) -> tuple[float, float]:
         return float(self.value_normalizer.mean), float(np.sqrt(self.value_normalizer.var + 1e-5))
@@ -507,9 +535,10 @@ class LazyMAPPO(LazyAlgorithmMixin):
             values = values * std + mean
         return values
 
-    def _critic_values(self, critic_inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _critic_values(self, critic_observations: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         with th.no_grad():
-            values, cost_values = self.policy.values(th.as_tensor(critic_inputs, device=self.device))
+            tensors = {key: th.as_tensor(array, device=self.device) for key, array in critic_observations.items()}
+            values, cost_values = self.policy.values(tensors)
         return self._real_values(values), cost_values.cpu().numpy().astype(np.float64)
 
     def _skipping_fraction(self, env_idx: int) -> float:
@@ -530,23 +559,41 @@ class LazyMAPPO(LazyAlgorithmMixin):
         """
         return len(self._pending[env_idx]) / self.env.n_agents
 
-    def _critic_row(self, env_idx: int, agent: str, state: np.ndarray, fraction: float) -> np.ndarray:
-        agent_idx = self.env.agent_index[agent]
-        return self.policy.critic_input(
-            self.env.last_obs[env_idx, agent_idx][None], state[None], np.array([fraction]), np.array([agent_idx])
-        )[0]
+    def _critic_rows(self, keys: list[tuple[int, str]]) -> dict[str, np.ndarray]:
+        """
+        The critic observations of some agents, now.
 
-    def _reset_env(self, env_idx: int, seed: int | None = None) -> None:
-        self.env.reset(env_idx, seed=seed)
-        self._pending[env_idx] = {}
-        self._episode_start[env_idx] = dict.fromkeys(self.env.alive[env_idx], True)
-        self._episode_returns[env_idx] = 0.0
-        self._episode_lengths[env_idx] = 0
+        :param keys: ``(env index, agent)`` pairs
+        :return: A batch of critic observations, one row per pair
+        """
+        env_indices = np.array([env_idx for env_idx, _ in keys])
+        agent_indices = np.array([self.env.agent_index[agent] for _, agent in keys])
+        states = {env_idx: self.env.global_state(env_idx) for env_idx in set(env_indices.tolist())}
+        return self.policy.critic_observation(
+            self.env.last_obs[env_indices, agent_indices],
+            np.stack([states[env_idx] for env_idx in env_indices.tolist()]),
+            np.array([self._skipping_fraction(env_idx) for env_idx in env_indices.tolist()]),
+            agent_indices,
+        )
+
+    def _reset_envs(self, indices: list[int], seeds: list[int | None]) -> None:
+        self.env.reset_many(indices, seeds)
+        for env_idx in indices:
+            self._pending[env_idx] = {}
+            self._episode_start[env_idx] = dict.fromkeys(self.env.alive[env_idx], True)
+            self._episode_returns[env_idx] = 0.0
+            self._episode_lengths[env_idx] = 0
+
+    def _start_episodes(self) -> None:
+        # The pool has just reset every copy: every agent starts an episode, no decision is pending
+        self._clear_env_state()
+        for env_idx in range(self.n_envs):
+            self._episode_start[env_idx] = dict.fromkeys(self.env.alive[env_idx], True)
+        self._needs_reset = False
 
     def _reset_all(self) -> None:
-        for env_idx in range(self.n_envs):
-            self._reset_env(env_idx, seed=None if self.seed is None else self.seed + env_idx)
-        self._needs_reset = False
+        self.env.reset()
+        self._start_episodes()
 
     def _queued_action_unavailable(self, env_idx: int, agent: str, pending: PendingDecision) -> bool:
         mask = self.env.last_masks[env_idx].get(agent)
@@ -577,7 +624,7 @@ class LazyMAPPO(LazyAlgorithmMixin):
             reward, cost = bootstrap_truncation(reward, cost, self.gamma**pending.steps, *bootstrap, self.cost_horizon)
         self.rollout_buffer.add(
             observation=pending.observation,
-            critic_input=pending.critic_input,
+            critic_observation=pending.critic_observation,
             action=pending.action,
             mask=pending.mask,
             value=pending.value,
@@ -595,21 +642,23 @@ class LazyMAPPO(LazyAlgorithmMixin):
         )
         self.lagrangian_callback.record([pending.steps])
 
-    def _decide(self) -> None:
-        """One batched actor forward over every live agent whose queue is empty, in every env."""
+    def _decide(self) -> int:
+        """
+        One batched actor forward over every live agent whose queue is empty, in every env.
+
+        :return: The number of decisions made
+        """
         deciders: list[tuple[int, str]] = []
         for env_idx in range(self.n_envs):
             for agent in self.env.possible_agents:
                 if agent in self.env.alive[env_idx] and agent not in self._pending[env_idx]:
                     deciders.append((env_idx, agent))
         if not deciders:
-            return
+            return 0
         env_indices = np.array([e for e, _ in deciders])
         agent_indices = np.array([self.env.agent_index[a] for _, a in deciders])
         observations = self.env.last_obs[env_indices, agent_indices]
-        states = np.stack([self.env.global_state(e) for e in range(self.n_envs)])[env_indices]
-        fractions = np.array([self._skipping_fraction(e) for e in range(self.n_envs)])[env_indices]
-        critic_inputs = self.policy.critic_input(observations, states, fractions, agent_indices)
+        critic_observations = self._critic_rows(deciders)
         masks_list = [self.env.last_masks[e].get(a) for e, a in deciders]
         use_masks = any(m is not None for m in masks_list) and isinstance(self.env.action_space, spaces.Discrete)
         masks = None
@@ -620,7 +669,7 @@ class LazyMAPPO(LazyAlgorithmMixin):
             obs_tensor = th.as_tensor(observations, device=self.device)
             mask_tensor = None if masks is None else th.as_tensor(masks, device=self.device)
             actions, skip_log_probs, action_log_probs = self.policy.act(obs_tensor, mask_tensor)
-        values, cost_values = self._critic_values(critic_inputs)
+        values, cost_values = self._critic_values(critic_observations)
         actions_np = actions.cpu().numpy()
         skip_np = skip_log_probs.cpu().numpy()
         action_np = action_log_probs.cpu().numpy()
@@ -631,7 +680,7 @@ class LazyMAPPO(LazyAlgorithmMixin):
                 env_action = np.clip(env_action, self.env.action_space.low, self.env.action_space.high)
             self._pending[env_idx][agent] = PendingDecision(
                 observation=observations[row].copy(),
-                critic_input=critic_inputs[row],
+                critic_observation={key: array[row].copy() for key, array in critic_observations.items()},
                 action=flat.copy(),
                 env_action=env_action,
                 mask=None if masks is None else masks[row],
@@ -645,6 +694,7 @@ class LazyMAPPO(LazyAlgorithmMixin):
             )
             self._episode_start[env_idx][agent] = False
         self._num_decisions += len(deciders)
+        return len(deciders)
 
     def _cut_unavailable(self, env_idx: int) -> None:
         """End the pending decisions whose queued action the env's latest action mask rules out."""
@@ -652,15 +702,45 @@ class LazyMAPPO(LazyAlgorithmMixin):
             if self._queued_action_unavailable(env_idx, agent, self._pending[env_idx][agent]):
                 self._finish(env_idx, agent, done=False)
 
-    def _step_env(self, env_idx: int) -> None:
+    def _step_envs(self) -> list[dict[str, Any]]:
         """
-        One primitive step of one env: every live agent takes the first action of its queue. Afterwards the queues
-        that ran out, the decisions of agents whose episode ended and those whose queued action the new mask rules
-        out are recorded, so that ``self._pending`` holds the non-empty queues (see :meth:`_skipping_fraction`).
+        One primitive step of every env (in parallel where the pool has workers): every live agent takes the
+        first action of its queue. Afterwards, per env, the queues that ran out, the decisions of agents whose
+        episode ended and those whose queued action the new mask rules out are recorded, so that
+        ``self._pending`` holds the non-empty queues (see :meth:`_skipping_fraction`); an env whose agents are all
+        done is reset.
+
+        :return: Per env, its rewards, terminations and truncations (for the callbacks' ``locals``)
         """
-        alive = [a for a in self.env.possible_agents if a in self.env.alive[env_idx]]
-        actions = {agent: self._pending[env_idx][agent].env_action for agent in alive}
-        _, rewards, terminations, truncations, _ = self.env.step(env_idx, actions)
+        alive = [[a for a in self.env.possible_agents if a in self.env.alive[env_idx]] for env_idx in range(self.n_envs)]
+        actions = [
+            {agent: self._pending[env_idx][agent].env_action for agent in alive[env_idx]} for env_idx in range(self.n_envs)
+        ]
+        results = self.env.step_many(list(range(self.n_envs)), actions)
+        finished_envs: list[int] = []
+        for env_idx, (_, rewards, terminations, truncations, _) in enumerate(results):
+            if self._process_step(env_idx, alive[env_idx], rewards, terminations, truncations):
+                finished_envs.append(env_idx)
+        if finished_envs:
+            self._reset_envs(finished_envs, [None] * len(finished_envs))
+        return [
+            dict(rewards=rewards, terminations=terminations, truncations=truncations)
+            for _, rewards, terminations, truncations, _ in results
+        ]
+
+    def _process_step(
+        self,
+        env_idx: int,
+        alive: list[str],
+        rewards: dict[str, Any],
+        terminations: dict[str, Any],
+        truncations: dict[str, Any],
+    ) -> bool:
+        """
+        Book one primitive step of one env (see :meth:`_step_envs`).
+
+        :return: Whether all its agents are done (the env is to be reset)
+        """
         check_finite_step(
             self.env.last_obs[env_idx],
             np.array(list(rewards.values()), dtype=np.float64),
@@ -669,7 +749,7 @@ class LazyMAPPO(LazyAlgorithmMixin):
         )
         self._env_time[env_idx] += 1
         self._episode_lengths[env_idx] += 1
-        still_present = set(self.env.envs[env_idx].agents)
+        still_present = self.env.present[env_idx]
         truncated: list[str] = []
         finished: list[str] = []
         for agent in alive:
@@ -690,19 +770,20 @@ class LazyMAPPO(LazyAlgorithmMixin):
         self._cut_unavailable(env_idx)
         if truncated:
             # Bootstrap with V of the state the truncated agents stand in: gamma^n V(s_end)
-            state = self.env.global_state(env_idx)
-            fraction = self._skipping_fraction(env_idx)
-            rows = np.stack([self._critic_row(env_idx, agent, state, fraction) for agent in truncated])
-            values, cost_values = self._critic_values(rows)
+            values, cost_values = self._critic_values(self._critic_rows([(env_idx, agent) for agent in truncated]))
             for row, (agent, pending) in enumerate(zip(truncated, truncated_decisions, strict=True)):
                 bootstrap = (float(values[row]), float(cost_values[row]))
                 self._record(env_idx, agent, pending, done=True, bootstrap=bootstrap)
                 finished.append(agent)
         for agent in finished:
             self.env.mark_dead(env_idx, agent)
-        if not self.env.alive[env_idx]:
-            self.ep_info_buffer.append({"r": float(self._episode_returns[env_idx]), "l": int(self._episode_lengths[env_idx])})
-            self._reset_env(env_idx)
+        if self.env.alive[env_idx]:
+            return False
+        self.ep_info_buffer.append(  # type: ignore[union-attr]
+            {"r": float(self._episode_returns[env_idx]), "l": int(self._episode_lengths[env_idx])}
+        )
+        self._episode_num += 1
+        return True
 
     def _flush(self) -> None:
         """
@@ -712,57 +793,88 @@ class LazyMAPPO(LazyAlgorithmMixin):
         decision started there); an agent without one decides at the next step, in the state it stands in now, and
         gets V and C of it.
         """
-        rows, keys = [], []
+        keys: list[tuple[int, str]] = []
         for env_idx in range(self.n_envs):
-            state: np.ndarray | None = None
             for agent in self.env.possible_agents:
                 if agent not in self.env.alive[env_idx]:
                     continue
-                agent_idx = self.env.agent_index[agent]
                 pending = self._pending[env_idx].get(agent)
                 if pending is not None:
-                    self.rollout_buffer.set_last_values(env_idx, agent_idx, pending.value, pending.cost_value)
+                    self.rollout_buffer.set_last_values(
+                        env_idx, self.env.agent_index[agent], pending.value, pending.cost_value
+                    )
                     continue
-                if state is None:
-                    state = self.env.global_state(env_idx)
-                rows.append(self._critic_row(env_idx, agent, state, self._skipping_fraction(env_idx)))
-                keys.append((env_idx, agent_idx))
-        if rows:
-            values, cost_values = self._critic_values(np.stack(rows))
-            for (env_idx, agent_idx), value, cost_value in zip(keys, values, cost_values, strict=True):
-                self.rollout_buffer.set_last_values(env_idx, agent_idx, float(value), float(cost_value))
+                keys.append((env_idx, agent))
+        if keys:
+            values, cost_values = self._critic_values(self._critic_rows(keys))
+            for (env_idx, agent), value, cost_value in zip(keys, values, cost_values, strict=True):
+                self.rollout_buffer.set_last_values(env_idx, self.env.agent_index[agent], float(value), float(cost_value))
 
-    def collect_rollouts(self) -> None:
-        """Run ``n_steps`` primitive steps in each env and fill the rollout buffer with the finished decisions."""
+    # ------------------------------------------------------------------ the SB3 loop
+    def collect_rollouts(  # type: ignore[override]
+        self,
+        env: BaseParallelEnvPool | None = None,
+        callback: BaseCallback | None = None,
+        rollout_buffer: MAPPODecisionBuffer | None = None,
+        n_rollout_steps: int | None = None,
+    ) -> bool:
+        """
+        Run primitive steps in every env until ``n_rollout_steps`` decisions per agent of each env copy have been
+        made, and fill the rollout buffer with the decisions that finished.
+
+        :param env: The env pool (default: the model's)
+        :param callback: Callback run at each primitive step of the vectorised env (None: none, e.g. outside ``learn``)
+        :param rollout_buffer: The buffer (default: the model's)
+        :param n_rollout_steps: Decisions per agent of each env copy (default: ``n_steps``)
+        :return: False if a callback stopped training
+        """
+        assert env is None or env is self.env, "LazyMAPPO collects rollouts in its own env pool"
+        assert rollout_buffer is None or rollout_buffer is self.rollout_buffer, "LazyMAPPO fills its own buffer"
+        n_rollout_steps = self.n_steps if n_rollout_steps is None else n_rollout_steps
         if self._needs_reset:
             self._reset_all()
         self.rollout_buffer.reset()
         self.lagrangian_callback.maybe_update(self._n_gradient_steps)
-        for _ in range(self.n_steps):
-            self._decide()
-            for env_idx in range(self.n_envs):
-                self._step_env(env_idx)
+        self.logger.record("lazyact/alpha", self.alpha)
+        self.policy.set_training_mode(False)
+        if callback is not None:
+            callback.on_rollout_start()
+        target = n_rollout_steps * self.n_envs * self.env.n_agents
+        decisions = 0
+        while decisions < target:
+            decisions += self._decide()
+            infos = self._step_envs()
             self.num_timesteps += self.n_envs
+            if callback is not None:
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    return False
         self._flush()
         self.rollout_buffer.compute_returns_and_advantage(myopic_cost=self.cost_horizon == "myopic")
+        if callback is not None:
+            callback.update_locals(locals())
+            callback.on_rollout_end()
+        return True
 
-    # ------------------------------------------------------------------ training
     def train(self) -> None:
-        """PPO epochs over the decisions of the rollout buffer (factored clipped loss as in LazyPPO)."""
+        """PPO epochs over the decisions of the rollout buffer (:func:`~sb3_lazyact.common.losses.lazy_ppo_loss`)."""
         buffer = self.rollout_buffer
+        if len(buffer) == 0:
+            return
+        self._update_learning_rate(self.policy.optimizer)
         if self.normalize_value:
             self.value_normalizer.update(buffer.data["returns"].astype(np.float64))
         value_scale = self._value_scale() if self.normalize_value else None
-        coefficients = self._loss_coefficients(self.clip_range)
+        coefficients = self._loss_coefficients(float(self.clip_range))
         alpha = self.alpha
-        self.policy.train()
+        self.policy.set_training_mode(True)
         losses = LossLog()
         for _ in range(self.n_epochs):
             for batch in buffer.get(self.batch_size, value_scale):
                 skip_log_prob, action_log_prob, skip_entropy, action_entropy = self.policy.evaluate_actions(
                     batch.observations, batch.actions, batch.masks
                 )
-                values, cost_values = self.policy.values(batch.critic_inputs)
+                values, cost_values = self.policy.values(batch.critic_observations)
                 lazy_loss = lazy_ppo_loss(
                     batch,
                     batch.old_action_log_prob,
@@ -775,63 +887,98 @@ class LazyMAPPO(LazyAlgorithmMixin):
                     alpha,
                     coefficients,
                 )
-                self.optimizer.zero_grad()
+                self.policy.optimizer.zero_grad()
                 lazy_loss.loss.backward()
                 th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
-                self.optimizer.step()
+                self.policy.optimizer.step()
                 self._n_gradient_steps += 1
                 losses.add(lazy_loss)
             self._n_updates += 1
-        self.policy.eval()
+        self.policy.set_training_mode(False)
         data = buffer.data
         self.logger.record("train/policy_gradient_loss", safe_mean(losses.policy_losses))
         self.logger.record("train/value_loss", safe_mean(losses.value_losses))
-        self.logger.record("train/entropy", -safe_mean(losses.entropy_losses))
-        self.logger.record("train/skip_entropy", -safe_mean(losses.skip_entropy_losses))
+        self.logger.record("train/entropy_loss", safe_mean(losses.entropy_losses))
+        self.logger.record("train/skip_entropy_loss", safe_mean(losses.skip_entropy_losses))
         self.logger.record("train/clip_fraction", safe_mean(losses.clip_fractions))
         self.logger.record("train/explained_variance", float(explained_variance(data["values"], data["returns"])))
-        self.logger.record("train/n_updates", self._n_updates)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self._record_lazyact(data["primitive_steps"], losses.cost_value_losses)
 
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        for candidate in callback if isinstance(callback, list) else [callback]:
+            for found in [candidate, *getattr(candidate, "callbacks", [])]:
+                if isinstance(found, EvalCallback):
+                    raise TypeError(
+                        "EvalCallback evaluates on a gymnasium VecEnv, which a LazyMAPPO model does not act in; evaluate "
+                        "with a callback that calls sb3_lazyact.mappo.evaluate_lazy_mappo(self.model, env_fn) every N "
+                        "steps (its _on_step), or with evaluate_lazy_mappo after learn"
+                    )
+                if isinstance(found, LagrangianCallback):
+                    raise ValueError(
+                        "callback includes a LagrangianCallback: a LazyMAPPO has its own multiplier "
+                        "(model.lagrangian_callback, built from its alpha_* arguments); leave it out of callback"
+                    )
+        return super()._init_callback(callback, progress_bar)
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        if reset_num_timesteps:
+            self._num_decisions = 0
+        if self._needs_reset:
+            self._last_obs = None  # a loaded model: its copies start afresh
+        # SB3 resets the pool (all copies, seeded by set_random_seed) when it restarts the count or has no observations
+        resets = reset_num_timesteps or self._last_obs is None
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if resets:
+            self._start_episodes()
+        return result
+
     def learn(
-        self: SelfLazyMAPPO, total_timesteps: int, log_interval: int = 1, reset_num_timesteps: bool = True
+        self: SelfLazyMAPPO,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "LazyMAPPO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
     ) -> SelfLazyMAPPO:
         """
-        Train for ``total_timesteps`` primitive steps of the vectorised env (rounded up to whole rollouts).
+        Train for ``total_timesteps`` primitive steps of the vectorised env (rounded up to whole rollouts), as SB3's
+        ``learn``. With ``reset_num_timesteps=False`` training resumes exactly where it stopped: the env copies, the
+        pending decisions, the counters, alpha and the optimiser carry on.
 
         :param total_timesteps: Primitive steps (summed over the env copies)
+        :param callback: SB3 callback(s), called once per primitive step of the vectorised env
         :param log_interval: Dump the logger every ``log_interval`` rollouts
-        :param reset_num_timesteps: Restart the step and decision counters (alpha and the optimiser carry on)
+        :param tb_log_name: TensorBoard run name
+        :param reset_num_timesteps: Restart the step and decision counters and the envs
+        :param progress_bar: Show SB3's progress bar (tqdm and rich), in primitive steps
         :return: self
         """
-        if reset_num_timesteps:
-            self.num_timesteps = 0
-            self._num_decisions = 0
-            self._needs_reset = True
-        target = self.num_timesteps + total_timesteps if not reset_num_timesteps else total_timesteps
-        start_time, start_steps = time.time(), self.num_timesteps
-        iteration = 0
-        while self.num_timesteps < target:
-            self.collect_rollouts()
-            self.train()
-            iteration += 1
-            if log_interval and iteration % log_interval == 0:
-                elapsed = max(time.time() - start_time, 1e-8)
-                self.logger.record("time/iterations", iteration)
-                self.logger.record("time/fps", int((self.num_timesteps - start_steps) / elapsed))
-                self.logger.record("time/total_timesteps", self.num_timesteps)
-                if self.ep_info_buffer:
-                    self.logger.record("rollout/ep_rew_mean", safe_mean([info["r"] for info in self.ep_info_buffer]))
-                    self.logger.record("rollout/ep_len_mean", safe_mean([info["l"] for info in self.ep_info_buffer]))
-                self.logger.dump(step=self.num_timesteps)
-        return self
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     # ------------------------------------------------------------------ acting, saving and loading
-    def predict(self, observations: dict[str, Any], deterministic: bool = True) -> dict[str, tuple[int, Any]]:
+    def predict(  # type: ignore[override]
+        self, observations: dict[str, Any], deterministic: bool = True
+    ) -> dict[str, tuple[int, Any]]:
         """
         One decision per agent (no queue: the caller repeats each action k more times).
 
-        :param observations: Observation per agent
+        :param observations: Observation per agent, as the env gives them
         :param deterministic: Modes instead of samples
         :return: ``(k, action)`` per agent
         """
@@ -864,6 +1011,9 @@ class LazyMAPPO(LazyAlgorithmMixin):
         :return: See :func:`sb3_lazyact.mappo.evaluate_lazy_mappo`
         :raises TypeError: if ``env_fn`` is a gymnasium env or a VecEnv (or not callable)
         """
+        import gymnasium as gym
+        from stable_baselines3.common.vec_env import VecEnv
+
         from sb3_lazyact.mappo.evaluation import evaluate_lazy_mappo  # it imports this module
 
         if not callable(env_fn) or isinstance(env_fn, (gym.Env, VecEnv)):
@@ -874,85 +1024,116 @@ class LazyMAPPO(LazyAlgorithmMixin):
             self, env_fn, n_eval_episodes=n_eval_episodes, deterministic=deterministic, count_flops=count_flops
         )
 
-    def _space_signature(self) -> dict[str, Any]:
-        # What a saved model must find again in the env it is loaded with
-        return {
-            "obs_dim": self.env.obs_dim,
-            "state_dim": self.env.state_dim,
-            "n_agents": self.env.n_agents,
-            "action_space": repr(self.env.action_space),
-        }
-
-    def save(self, path: str) -> None:
+    def get_env(self) -> BaseParallelEnvPool:  # type: ignore[override]
         """
-        Save the constructor arguments, the policy and optimiser weights, alpha and the multiplier's state,
-        the value normaliser and the counters (``torch.save`` of a dict).
-
-        :param path: File path
+        :return: The env pool (SB3's callbacks read ``num_envs`` from it)
         """
-        th.save(
-            {
-                "policy_class": self.policy_class,
-                "init_kwargs": self._init_kwargs,
-                "spaces": self._space_signature(),
-                "policy": self.policy.state_dict(),
-                "optimizer": self.optimizer.state_dict(),
-                "lagrangian": self.lagrangian_callback.__getstate__(),
-                "value_normalizer": (self.value_normalizer.mean, self.value_normalizer.var, self.value_normalizer.count),
-                "num_timesteps": self.num_timesteps,
-                "num_decisions": self._num_decisions,
-                "n_gradient_steps": self._n_gradient_steps,
-                "n_updates": self._n_updates,
-            },
-            path,
+        return self.env
+
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        """
+        Not available: the env copies are built from ``env_fn``; build a new model (or ``load`` with another
+        ``env_fn``) instead.
+
+        :raises TypeError: always
+        """
+        raise TypeError(
+            "LazyMAPPO builds its env copies from env_fn: set_env does not apply; use "
+            "LazyMAPPO.load(path, env_fn, n_envs=...) to continue training on other copies"
         )
 
     @classmethod
-    def load(
-        cls: type[SelfLazyMAPPO], path: str, env_fn: Callable[[], Any], device: th.device | str = "cpu", **kwargs: Any
+    def load(  # type: ignore[override]
+        cls: type[SelfLazyMAPPO],
+        path: "str | os.PathLike[str]",
+        env_fn: Callable[[], Any],
+        device: th.device | str = "cpu",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        **kwargs: Any,
     ) -> SelfLazyMAPPO:
         """
-        Load a model saved with :meth:`save` (``torch.load`` with ``weights_only=False``: load only files you trust).
+        Load a model saved with :meth:`save` (an SB3 zip; its data is unpickled: load only files you trust).
 
-        Arguments in ``kwargs`` override the saved ones, and the model, its multiplier and ``_init_kwargs`` all
-        take them: the multiplier's state (alpha, the PID terms, its counters and measurement window) is restored,
-        its settings (``target_skip_ratio``, ``alpha_lr``, ``alpha_update_interval``, ``alpha_kp``, ``alpha_kd``)
-        are the given ones (see :func:`restore_multiplier_state`); ``initial_alpha`` restarts alpha at that value;
-        ``learning_rate`` and ``skip_lr_scale`` set the restored optimiser's learning rates.
+        Arguments in ``kwargs`` override the saved constructor arguments. The multiplier's state (alpha, the PID
+        terms, its counters and measurement window) is restored, its settings (``target_skip_ratio``, ``alpha_lr``,
+        ``alpha_update_interval``, ``alpha_kp``, ``alpha_kd``) are the given ones (see
+        :func:`restore_multiplier_state`); ``initial_alpha`` restarts alpha at that value; ``learning_rate`` and
+        ``skip_lr_scale`` set the restored optimiser's learning rates. The counters (``num_timesteps``, decisions,
+        gradient steps, updates), the value normaliser and the episode statistics are restored; the env copies
+        start afresh (``learn(reset_num_timesteps=False)`` resets them at its first rollout and counts on).
 
         :param path: File path
         :param env_fn: Returns a new ParallelEnv (the same kind as in training)
         :param device: Torch device
-        :param kwargs: Constructor arguments to override (e.g. ``n_envs``, ``target_skip_ratio``)
+        :param custom_objects: As for SB3's ``load``
+        :param print_system_info: As for SB3's ``load``
+        :param kwargs: Constructor arguments to override (e.g. ``n_envs``, ``num_workers``, ``target_skip_ratio``)
         :return: The model
         :raises FileNotFoundError: if there is no file at ``path``
-        :raises ValueError: if the file is not a LazyMAPPO file, or the env does not match the saved model
+        :raises ValueError: if the file is not a LazyMAPPO model (e.g. a LazyPPO zip, or a LazyMAPPO file from before
+            the SB3 format), or the env does not match the saved model
         """
         path = os.fspath(path)
-        data = read_saved_model(path, device)
-        init_kwargs = dict(data["init_kwargs"])
-        init_kwargs.update(kwargs)
-        model = cls(data["policy_class"], env_fn, device=device, **init_kwargs)
-        saved, current = data.get("spaces"), model._space_signature()
+        if not os.path.exists(path) and not os.path.exists(f"{path}.zip"):
+            raise FileNotFoundError(f"no LazyMAPPO file at {path!r}: give the path that LazyMAPPO.save(path) wrote")
+        file = path if os.path.exists(path) else f"{path}.zip"
+        if not zipfile.is_zipfile(file):
+            _refuse_pre_sb3_file(file)
+        with zipfile.ZipFile(file) as archive:
+            if "data" not in archive.namelist():  # a torch.save file is a zip too, without SB3's entries
+                _refuse_pre_sb3_file(file)
+        try:
+            data, params, _ = load_from_zip_file(
+                file, device=device, custom_objects=custom_objects, print_system_info=print_system_info
+            )
+        except (ValueError, RuntimeError, EOFError, KeyError, zipfile.BadZipFile) as error:
+            raise ValueError(f"{path!r} is damaged or not an SB3 model zip ({type(error).__name__}: {error})") from error
+        if data is None or params is None:
+            raise ValueError(f"{path!r} is damaged or not an SB3 model zip: it lacks its data or its parameters")
+        policy_class = data.get("policy_class")
+        if not (isinstance(policy_class, type) and issubclass(policy_class, LazyMAPPOPolicy)):
+            name = getattr(policy_class, "__name__", repr(policy_class))
+            raise ValueError(
+                f"{path!r} is not a LazyMAPPO file: it is an SB3 model zip of another algorithm (policy {name}); load "
+                "it with the class that saved it (LazyPPO.load(path) for a LazyPPO model), and LazyMAPPO models with "
+                "LazyMAPPO.load"
+            )
+        saved_callback = data["lagrangian_callback"]
+        saved_state = saved_callback.__getstate__()
+        arguments = {
+            name: data[name]
+            for name in inspect.signature(cls.__init__).parameters
+            if name in data and name not in ("policy", "env_fn", "device", "seed")
+        }
+        arguments.update(
+            seed=data.get("seed"),
+            target_skip_ratio=saved_callback.target_skip_ratio,
+            alpha_lr=saved_callback.alpha_lr,
+            alpha_update_interval=saved_callback.update_interval,
+            alpha_kp=getattr(saved_callback, "kp", 0.0),
+            alpha_kd=getattr(saved_callback, "kd", 0.0),
+        )
+        arguments.update(kwargs)
+        model = cls(policy_class, env_fn, device=device, _init_setup_model=False, **arguments)  # type: ignore[arg-type]
+        saved, current = data.get("env_signature"), model.env_signature
         if saved is not None and saved != current:
+            model.env.close()
             differences = ", ".join(f"{key} {saved[key]} (env: {current[key]})" for key in saved if saved[key] != current[key])
             raise ValueError(f"env mismatch: the model in {path} was saved with {differences}")
-        model.policy.load_state_dict(data["policy"])
-        model.optimizer.load_state_dict(data["optimizer"])
-        # load_state_dict brings back the saved learning rates and scales: the model's own (possibly overridden) ones apply
-        for group, lr_scale in zip(model.optimizer.param_groups, (1.0, model.skip_lr_scale), strict=True):
+        for name in RESTORED_STATE:
+            if name in data:
+                setattr(model, name, data[name])
+        model._setup_model()
+        model.set_parameters(params, exact_match=True, device=device)
+        # the saved optimiser state brings back the saved learning rates and scales: the model's own ones apply
+        for group, lr_scale in zip(model.policy.optimizer.param_groups, (1.0, model.skip_lr_scale), strict=True):
             group["lr_scale"] = lr_scale
-        set_learning_rate(model.optimizer, float(model.learning_rate))
+        set_learning_rate(model.policy.optimizer, model.lr_schedule(model._current_progress_remaining))
         restore_multiplier_state(
             model.lagrangian_callback,
-            data["lagrangian"],
-            int(data["n_gradient_steps"]),
+            saved_state,
+            int(model._n_gradient_steps),
             restart_alpha=kwargs.get("initial_alpha"),
         )
-        mean, var, count = data["value_normalizer"]
-        model.value_normalizer.mean, model.value_normalizer.var, model.value_normalizer.count = mean, var, count
-        model.num_timesteps = data["num_timesteps"]
-        model._num_decisions = data["num_decisions"]
-        model._n_gradient_steps = data["n_gradient_steps"]
-        model._n_updates = data["n_updates"]
         return model

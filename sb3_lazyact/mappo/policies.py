@@ -1,163 +1,219 @@
-"""Parameter-shared lazy actor and centralised critic (reward V and cost C) for LazyMAPPO."""
+"""Parameter-shared lazy actor and centralised critic (reward V and cost C) for LazyMAPPO, as SB3 policies."""
+
+from functools import partial
+from typing import Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.preprocessing import preprocess_obs
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, NatureCNN
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_lazyact.common.distributions import (
-    MaskedSkipActionDistribution,
-    make_inner_distribution,
-    split_composite_space,
-)
-from sb3_lazyact.common.policies import no_skip_bias
-from sb3_lazyact.common.wrappers import composite_action_space
+from sb3_lazyact.common.distributions import SkipActionDistribution
+from sb3_lazyact.common.policies import LazyActorCriticPolicy
+
+# Keys of the critic's observation (a Dict: gymnasium orders them by name, and so does the default extractor)
+CRITIC_OBSERVATION_KEY = "observation"
+CRITIC_STATE_KEY = "state"
+CRITIC_SKIPPING_KEY = "skipping"
+CRITIC_AGENT_ID_KEY = "agent_id"
 
 
-def _mlp(input_dim: int, net_arch: list[int], activation_fn: type[nn.Module]) -> tuple[nn.Sequential, int]:
-    layers: list[nn.Module] = []
-    last = input_dim
-    for width in net_arch:
-        layers += [nn.Linear(last, width), activation_fn()]
-        last = width
-    return nn.Sequential(*layers), last
-
-
-class LazyMAPPOPolicy(nn.Module):
+def critic_observation_space(
+    actor_space: spaces.Box, state_space: spaces.Box, n_agents: int, use_agent_id: bool
+) -> spaces.Dict:
     """
-    MAPPO with LazyAct heads, shared by all agents.
+    The centralised critic's observation space: the agent's own observation, the global state, the fraction of the
+    env's agents that are skipping and (with ``use_agent_id``) the agent's one-hot id.
 
-    Actor (decentralised, on the agent's own observation): an MLP (``net_arch``, 64-64 by default), then as in
-    :class:`sb3_lazyact.common.policies.LazyActorCriticPolicy` a skip head ``Linear(latent -> K + 1)`` on the
-    detached latent and an action head ``Linear(latent + onehot(k) -> actions)``.
-
-    Critic (centralised): an MLP of the same shape on the critic input
-
-    ``[agent observation (obs_dim), global state (state_dim), fraction of agents skipping (1), onehot(agent)]``
-
-    (the one-hot id, of size n_agents, only with ``use_agent_id``)
-
-    (see :meth:`critic_input`), with a reward value head V and a cost value head C.
-
-    :param obs_dim: Size of an agent's (flat) observation
-    :param state_dim: Size of the global state
+    :param actor_space: The actor's observation space (one agent)
+    :param state_space: The global state's space (``env.state()``, or the agents' observations stacked)
     :param n_agents: Number of possible agents
-    :param action_space: The agents' (inner) action space: ``Discrete``, ``MultiDiscrete`` or ``Box``
-    :param max_skip: K
-    :param net_arch: Hidden layer widths of the actor and of the critic
+    :param use_agent_id: Include the one-hot id
+    :return: A ``Dict`` space with the keys ``observation``, ``state``, ``skipping`` (and ``agent_id``)
+    """
+    parts: dict[str, spaces.Space] = {
+        CRITIC_OBSERVATION_KEY: actor_space,
+        CRITIC_STATE_KEY: state_space,
+        CRITIC_SKIPPING_KEY: spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float32),
+    }
+    if use_agent_id:
+        parts[CRITIC_AGENT_ID_KEY] = spaces.Box(0.0, 1.0, shape=(n_agents,), dtype=np.float32)
+    return spaces.Dict(parts)
+
+
+def _mlp(input_dim: int, layers: list[int], activation_fn: type[nn.Module]) -> tuple[nn.Sequential, int]:
+    modules: list[nn.Module] = []
+    last = input_dim
+    for width in layers:
+        modules += [nn.Linear(last, width), activation_fn()]
+        last = width
+    return nn.Sequential(*modules), last
+
+
+class CentralisedMlpExtractor(nn.Module):
+    """
+    SB3's ``MlpExtractor`` with the actor and the critic on different inputs: ``policy_net`` on the actor's
+    features (the agent's observation), ``value_net`` on the critic's features (its global view).
+
+    :param actor_features_dim: Size of the actor's features
+    :param critic_features_dim: Size of the critic's features
+    :param net_arch: Hidden layer widths, a list (the same for both) or ``dict(pi=[...], vf=[...])``, as in SB3
     :param activation_fn: Activation function
-    :param use_agent_id: Append the agent's one-hot id to the critic input
-    :param ortho_init: Orthogonal initialisation (SB3's gains)
-    :param log_std_init: Initial log standard deviation (``Box`` actions)
-    :param initial_no_skip_prob: If set, the skip head starts choosing ``k = 0`` with this probability
-    :param detach_skip_features: Stop the skip head's gradient at the actor latent
     """
 
     def __init__(
         self,
-        obs_dim: int,
-        state_dim: int,
-        n_agents: int,
-        action_space: spaces.Space,
-        max_skip: int,
-        net_arch: list[int] | None = None,
-        activation_fn: type[nn.Module] = nn.Tanh,
-        use_agent_id: bool = False,
-        ortho_init: bool = True,
-        log_std_init: float = 0.0,
-        initial_no_skip_prob: float | None = None,
-        detach_skip_features: bool = True,
+        actor_features_dim: int,
+        critic_features_dim: int,
+        net_arch: list[int] | dict[str, list[int]],
+        activation_fn: type[nn.Module],
     ) -> None:
         super().__init__()
-        net_arch = [64, 64] if net_arch is None else list(net_arch)
-        self.obs_dim = obs_dim
-        self.state_dim = state_dim
-        self.n_agents = n_agents
-        self.raw_action_space = action_space
-        self.max_skip = max_skip
-        self.use_agent_id = use_agent_id
-        self.detach_skip_features = detach_skip_features
-        self.composite_space = composite_action_space(action_space, max_skip)
-        _, self.inner_action_space = split_composite_space(self.composite_space)
-        self.critic_dim = obs_dim + state_dim + 1 + (n_agents if use_agent_id else 0)
-
-        self.actor, latent_pi = _mlp(obs_dim, net_arch, activation_fn)
-        self.critic, latent_vf = _mlp(self.critic_dim, net_arch, activation_fn)
-        n_skips = max_skip + 1
-        inner_distribution = make_inner_distribution(self.inner_action_space)
-        self.skip_net = nn.Linear(latent_pi, n_skips)
-        self.log_std: nn.Parameter | None = None
-        if isinstance(self.inner_action_space, spaces.Box):
-            self.action_net, self.log_std = inner_distribution.proba_distribution_net(  # type: ignore[call-arg]
-                latent_dim=latent_pi + n_skips, log_std_init=log_std_init
-            )
+        if isinstance(net_arch, dict):
+            unknown = set(net_arch) - {"pi", "vf"}
+            if unknown:
+                raise ValueError(f"net_arch as a dict takes the keys 'pi' and 'vf', got net_arch={net_arch!r}")
+            pi_layers, vf_layers = list(net_arch.get("pi", [])), list(net_arch.get("vf", []))
         else:
-            self.action_net = inner_distribution.proba_distribution_net(latent_dim=latent_pi + n_skips)  # type: ignore[call-arg]
-        self.value_net = nn.Linear(latent_vf, 1)
-        self.cost_value_net = nn.Linear(latent_vf, 1)
-        if ortho_init:
-            gains = {
-                self.actor: np.sqrt(2),
-                self.critic: np.sqrt(2),
-                self.action_net: 0.01,
-                self.skip_net: 0.01,
-                self.value_net: 1.0,
-                self.cost_value_net: 1.0,
-            }
-            for module, gain in gains.items():
-                for layer in module.modules():
-                    if isinstance(layer, nn.Linear):
-                        nn.init.orthogonal_(layer.weight, gain=gain)
-                        nn.init.zeros_(layer.bias)
-        if initial_no_skip_prob is not None:
-            with th.no_grad():
-                self.skip_net.weight.zero_()
-                self.skip_net.bias.copy_(no_skip_bias(max_skip, initial_no_skip_prob))
+            pi_layers = vf_layers = list(net_arch)
+        self.policy_net, self.latent_dim_pi = _mlp(actor_features_dim, pi_layers, activation_fn)
+        self.value_net, self.latent_dim_vf = _mlp(critic_features_dim, vf_layers, activation_fn)
 
-    def critic_input(
-        self, observations: np.ndarray, states: np.ndarray, skipping_fractions: np.ndarray, agent_indices: np.ndarray
-    ) -> np.ndarray:
+    def forward(self, actor_features: th.Tensor, critic_features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
-        Build the critic's input rows.
+        :param actor_features: The actor's features
+        :param critic_features: The critic's features
+        :return: The actor's and the critic's latents
+        """
+        return self.forward_actor(actor_features), self.forward_critic(critic_features)
 
-        :param observations: Agent observations, shape ``(batch, obs_dim)``
-        :param states: Global states, shape ``(batch, state_dim)``
-        :param skipping_fractions: Fraction of the env's possible agents whose action queue is non-empty, ``(batch,)``
-        :param agent_indices: Index of each agent in ``possible_agents``, ``(batch,)``
-        :return: ``[observation, state, fraction, onehot(agent)?]``, shape ``(batch, critic_dim)``
+    def forward_actor(self, features: th.Tensor) -> th.Tensor:
         """
-        parts = [
-            np.asarray(observations, dtype=np.float32).reshape(len(agent_indices), -1),
-            np.asarray(states, dtype=np.float32).reshape(len(agent_indices), -1),
-            np.asarray(skipping_fractions, dtype=np.float32).reshape(-1, 1),
-        ]
-        if self.use_agent_id:
-            parts.append(np.eye(self.n_agents, dtype=np.float32)[np.asarray(agent_indices, dtype=np.int64)])
-        return np.concatenate(parts, axis=1)
+        :param features: The actor's features
+        :return: The actor's latent
+        """
+        return self.policy_net(features)
 
-    def distribution(self, observations: th.Tensor, masks: th.Tensor | None = None) -> MaskedSkipActionDistribution:
+    def forward_critic(self, features: th.Tensor) -> th.Tensor:
         """
-        :param observations: Agent observations, ``(batch, obs_dim)``
-        :param masks: Optional action masks, ``(batch, n_actions)``
+        :param features: The critic's features
+        :return: The critic's latent
+        """
+        return self.value_net(features)
+
+
+class LazyMAPPOPolicy(LazyActorCriticPolicy):
+    """
+    MAPPO with LazyAct heads, shared by all agents: a :class:`sb3_lazyact.common.policies.LazyActorCriticPolicy`
+    whose actor (SB3 features extractor, ``mlp_extractor.policy_net``, skip head, action head conditioned on k) sees
+    the agent's own observation and whose critic is centralised.
+
+    Critic: its own features extractor (``critic_features_extractor_class``, SB3's ``CombinedExtractor`` by
+    default: images through a ``NatureCNN``, vectors flattened) on the critic's ``Dict`` observation
+    (see :func:`critic_observation_space`): ``agent_id`` (one-hot, with ``use_agent_id``), ``observation`` (the
+    agent's), ``skipping`` (the fraction of the env's agents whose action queue is non-empty) and ``state``
+    (the global state), then ``mlp_extractor.value_net`` and the reward value head V and the cost value head C.
+
+    ``net_arch``, ``activation_fn``, ``features_extractor_class`` and the other arguments are SB3's (``net_arch``:
+    a list for both the actor and the critic, or ``dict(pi=[...], vf=[...])``). The actor's features extractor is
+    its own (``share_features_extractor`` must stay True: the critic has a separate one anyway).
+
+    :param observation_space: The actor's observation space (one agent's observation)
+    :param action_space: The composite action space ``[k, *a]`` (see
+        :func:`sb3_lazyact.common.wrappers.composite_action_space`)
+    :param lr_schedule: Learning rate schedule
+    :param critic_observation_space: The critic's observation space (:func:`critic_observation_space`)
+    :param critic_features_extractor_class: Features extractor of the critic
+    :param critic_features_extractor_kwargs: Its keyword arguments (for ``CombinedExtractor``, ``normalized_image``
+        defaults to ``not normalize_images``)
+    :param deterministic_skip: The deployed skip rule (see :class:`LazyActorCriticPolicy`; ``"mode"`` here)
+    :param kwargs: The other arguments of :class:`LazyActorCriticPolicy`
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        critic_observation_space: spaces.Dict | None = None,
+        critic_features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        critic_features_extractor_kwargs: dict[str, Any] | None = None,
+        deterministic_skip: str = "mode",
+        share_features_extractor: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        if not isinstance(critic_observation_space, spaces.Dict):
+            raise TypeError(
+                "critic_observation_space must be the critic's Dict space (sb3_lazyact.mappo.policies."
+                f"critic_observation_space(...); LazyMAPPO builds it), got {critic_observation_space!r}"
+            )
+        if not share_features_extractor:
+            raise ValueError(
+                "share_features_extractor=False does not apply to LazyMAPPO policies: the centralised critic always has "
+                "its own features extractor (set it with critic_features_extractor_class), got share_features_extractor=False"
+            )
+        self.critic_observation_space = critic_observation_space
+        self.critic_features_extractor_class = critic_features_extractor_class
+        self.critic_features_extractor_kwargs = dict(critic_features_extractor_kwargs or {})
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            deterministic_skip=deterministic_skip,
+            share_features_extractor=True,
+            **kwargs,
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            critic_observation_space=self.critic_observation_space,
+            critic_features_extractor_class=self.critic_features_extractor_class,
+            critic_features_extractor_kwargs=self.critic_features_extractor_kwargs,
+        )
+        return data
+
+    def _build_mlp_extractor(self) -> None:
+        # Called by LazyActorCriticPolicy._build before the heads and the optimiser: the critic's extractor first
+        extractor_kwargs = dict(self.critic_features_extractor_kwargs)
+        if issubclass(self.critic_features_extractor_class, CombinedExtractor):
+            extractor_kwargs.setdefault("normalized_image", not self.normalize_images)
+        self.critic_features_extractor = self.critic_features_extractor_class(
+            self.critic_observation_space, **extractor_kwargs
+        )
+        self.mlp_extractor = CentralisedMlpExtractor(  # type: ignore[assignment]
+            self.features_dim,
+            self.critic_features_extractor.features_dim,
+            self.net_arch,
+            self.activation_fn,
+        )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        if self.ortho_init:
+            self.critic_features_extractor.apply(partial(self.init_weights, gain=np.sqrt(2)))
+
+    # ------------------------------------------------------------------ actor
+    def distribution(self, observations: th.Tensor, masks: Any = None) -> SkipActionDistribution:
+        """
+        :param observations: Agent observations, ``(batch, *observation_space.shape)``
+        :param masks: Optional action masks, ``(batch, n_actions)`` booleans
         :return: The joint skip / action distribution
         """
-        latent_pi = self.actor(observations)
-        skip_input = latent_pi.detach() if self.detach_skip_features else latent_pi
-        distribution = MaskedSkipActionDistribution(
-            self.max_skip, self.inner_action_space, self.action_net, self.log_std, True, masks=masks
-        )
-        distribution.proba_distribution(self.skip_net(skip_input), latent_pi)
-        return distribution
+        return self.get_distribution(observations, action_masks=masks)
 
     def act(
-        self, observations: th.Tensor, masks: th.Tensor | None = None, deterministic: bool = False
+        self, observations: th.Tensor, masks: Any = None, deterministic: bool = False
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """
         One decision per row.
 
         :param observations: Agent observations
         :param masks: Optional action masks
-        :param deterministic: Take the modes instead of sampling
+        :param deterministic: Take the modes (the ``deterministic_skip`` rule for k) instead of sampling
         :return: Flat actions ``[k, *a]``, ``log pi_k(k | o)`` and ``log pi_a(a | o, k)``
         """
         distribution = self.distribution(observations, masks)
@@ -165,7 +221,20 @@ class LazyMAPPOPolicy(nn.Module):
         skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
         return actions, skip_log_prob, action_log_prob
 
-    def decide(self, observations: th.Tensor, masks: th.Tensor | None = None, deterministic: bool = True) -> th.Tensor:
+    def forward(  # type: ignore[override]
+        self, obs: PyTorchObs, deterministic: bool = False, action_masks: Any = None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        The actor's forward (the critic needs the critic observation: see :meth:`values`).
+
+        :param obs: Agent observations
+        :param deterministic: Take the modes instead of sampling
+        :param action_masks: Optional action masks
+        :return: See :meth:`act`
+        """
+        return self.act(obs, action_masks, deterministic)  # type: ignore[arg-type]
+
+    def decide(self, observations: th.Tensor, masks: Any = None, deterministic: bool = True) -> th.Tensor:
         """
         The deployment forward: one decision per row, without the log-probabilities training needs.
 
@@ -176,21 +245,97 @@ class LazyMAPPOPolicy(nn.Module):
         """
         return self.distribution(observations, masks).get_actions(deterministic=deterministic)
 
-    def values(self, critic_inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """
-        :param critic_inputs: Rows from :meth:`critic_input`
-        :return: Reward values V (normalised if value normalisation is on) and cost values C, each ``(batch,)``
-        """
-        latent_vf = self.critic(critic_inputs)
-        return self.value_net(latent_vf).flatten(), self.cost_value_net(latent_vf).flatten()
-
-    def evaluate_actions(
-        self, observations: th.Tensor, actions: th.Tensor, masks: th.Tensor | None = None
+    def evaluate_actions(  # type: ignore[override]
+        self, obs: PyTorchObs, actions: th.Tensor, action_masks: Any = None
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """
-        :param observations: Agent observations
+        :param obs: Agent observations
         :param actions: Flat actions ``[k, *a]``
-        :param masks: Optional action masks
-        :return: ``log pi_k``, ``log pi_a``, skip entropy and action entropy (at the given k)
+        :param action_masks: The masks the actions were chosen under, or None
+        :return: ``log pi_k``, ``log pi_a``, skip entropy and action entropy (at the given k); the critic's values
+            come from :meth:`values`
         """
-        return self.distribution(observations, masks).log_prob_and_entropy(actions)
+        return self.distribution(obs, action_masks).log_prob_and_entropy(actions)
+
+    # ------------------------------------------------------------------ critic
+    def critic_latent(self, critic_observations: dict[str, th.Tensor]) -> th.Tensor:
+        """
+        :param critic_observations: Critic observations (see :meth:`critic_observation`), as tensors
+        :return: The critic's latent
+        """
+        preprocessed = preprocess_obs(critic_observations, self.critic_observation_space, self.normalize_images)
+        return self.mlp_extractor.forward_critic(self.critic_features_extractor(preprocessed))
+
+    def values(self, critic_observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
+        """
+        :param critic_observations: Critic observations, as tensors
+        :return: Reward values V (normalised if value normalisation is on) and cost values C, each ``(batch,)``
+        """
+        latent_vf = self.critic_latent(critic_observations)
+        return self.value_net(latent_vf).flatten(), self.cost_value_net(latent_vf).flatten()
+
+    def predict_values(self, obs: PyTorchObs) -> th.Tensor:  # type: ignore[override]
+        """
+        :param obs: Critic observations (not the actor's: the critic is centralised)
+        :return: V, shape ``(batch, 1)``
+        """
+        return self.value_net(self.critic_latent(obs))  # type: ignore[arg-type]
+
+    def predict_cost_values(self, obs: PyTorchObs) -> th.Tensor:
+        """
+        :param obs: Critic observations
+        :return: C, shape ``(batch, 1)``
+        """
+        return self.cost_value_net(self.critic_latent(obs))  # type: ignore[arg-type]
+
+    def predict_values_and_costs(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        """
+        :param obs: Critic observations
+        :return: V and C, each ``(batch, 1)``
+        """
+        latent_vf = self.critic_latent(obs)  # type: ignore[arg-type]
+        return self.value_net(latent_vf), self.cost_value_net(latent_vf)
+
+    def critic_observation(
+        self, observations: np.ndarray, states: np.ndarray, skipping_fractions: np.ndarray, agent_indices: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """
+        Build the critic's observations.
+
+        :param observations: Agent observations, ``(batch, *observation_space.shape)``
+        :param states: Global states, ``(batch, *state_shape)``
+        :param skipping_fractions: Fraction of the env's possible agents whose action queue is non-empty, ``(batch,)``
+        :param agent_indices: Index of each agent in ``possible_agents``, ``(batch,)``
+        :return: The batch as a dict (the keys of :attr:`critic_observation_space`)
+        """
+        batch = len(agent_indices)
+        result = {
+            CRITIC_OBSERVATION_KEY: np.asarray(observations),
+            CRITIC_STATE_KEY: np.asarray(states),
+            CRITIC_SKIPPING_KEY: np.asarray(skipping_fractions, dtype=np.float32).reshape(batch, 1),
+        }
+        if CRITIC_AGENT_ID_KEY in self.critic_observation_space.spaces:
+            n_agents = self.critic_observation_space[CRITIC_AGENT_ID_KEY].shape[0]
+            result[CRITIC_AGENT_ID_KEY] = np.eye(n_agents, dtype=np.float32)[np.asarray(agent_indices, dtype=np.int64)]
+        return result
+
+
+class LazyMAPPOCnnPolicy(LazyMAPPOPolicy):
+    """:class:`LazyMAPPOPolicy` with SB3's ``NatureCNN`` as the actor's features extractor by default (the critic's
+    ``CombinedExtractor`` puts a ``NatureCNN`` on each image it sees)."""
+
+    def __init__(self, *args: Any, features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN, **kwargs: Any) -> None:
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+MlpPolicy = LazyMAPPOPolicy
+CnnPolicy = LazyMAPPOCnnPolicy
+
+__all__ = [
+    "CentralisedMlpExtractor",
+    "CnnPolicy",
+    "LazyMAPPOCnnPolicy",
+    "LazyMAPPOPolicy",
+    "MlpPolicy",
+    "critic_observation_space",
+]
