@@ -5,6 +5,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from pettingzoo import ParallelEnv
 
 
 class CountingEnv(gym.Env):
@@ -162,3 +163,106 @@ class RotatingMaskEnv(gym.Env):
         self.actions.append(int(action))
         self.t += 1
         return self._obs(), 1.0, False, self.t >= self.length, {}
+
+
+class ImageParallelEnv(ParallelEnv):
+    """
+    A small image ParallelEnv: ``n_agents`` agents each see a ``size x size x channels`` uint8 image (channel-last,
+    as PettingZoo's image envs give them) whose bright square sits in one of ``n_actions`` columns; an agent earns 1
+    for the action naming that column. The column moves every 4 steps; every agent is truncated at
+    ``max_cycles``.
+
+    :param n_agents: Number of agents
+    :param size: Image height and width
+    :param channels: Colour channels (3: RGB)
+    :param n_actions: Columns, and actions
+    :param max_cycles: Episode length (truncation)
+    """
+
+    metadata: dict[str, Any] = {"name": "image_parallel_v0", "render_modes": []}
+
+    def __init__(self, n_agents: int = 3, size: int = 40, channels: int = 3, n_actions: int = 3, max_cycles: int = 12) -> None:
+        self.possible_agents = [f"agent_{i}" for i in range(n_agents)]
+        self.agents: list[str] = []
+        self.size, self.channels, self.n_actions, self.max_cycles = size, channels, n_actions, max_cycles
+        self.t = 0
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return spaces.Box(0, 255, shape=(self.size, self.size, self.channels), dtype=np.uint8)
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return spaces.Discrete(self.n_actions)
+
+    def target(self) -> int:
+        return (self.t // 4) % self.n_actions
+
+    def _image(self, agent_idx: int) -> np.ndarray:
+        image = np.full((self.size, self.size, self.channels), 20 * agent_idx, dtype=np.uint8)
+        width = self.size // self.n_actions
+        image[: self.size // 2, self.target() * width : (self.target() + 1) * width] = 250
+        return image
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {agent: self._image(i) for i, agent in enumerate(self.possible_agents) if agent in self.agents}
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self.agents = list(self.possible_agents)
+        self.t = 0
+        return self._obs(), {agent: {} for agent in self.agents}
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        target = self.target()
+        rewards = {agent: float(int(actions[agent]) == target) for agent in self.agents}
+        self.t += 1
+        terminations = dict.fromkeys(self.agents, False)
+        truncations = dict.fromkeys(self.agents, self.t >= self.max_cycles)
+        observations = self._obs()
+        infos = {agent: {} for agent in self.agents}
+        if self.t >= self.max_cycles:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
+
+
+class HeterogeneousParallelEnv(ParallelEnv):
+    """
+    Two agents with different spaces (for SuperSuit's padding wrappers): ``agent_0`` sees 3 floats and has 2
+    actions, ``agent_1`` sees 5 floats and has 4 actions. Reward 1 for action 0; truncation after ``max_cycles``.
+    """
+
+    metadata: dict[str, Any] = {"name": "heterogeneous_v0", "render_modes": []}
+
+    def __init__(self, max_cycles: int = 8) -> None:
+        self.possible_agents = ["agent_0", "agent_1"]
+        self.agents: list[str] = []
+        self.max_cycles = max_cycles
+        self.t = 0
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        size = 3 if agent == "agent_0" else 5
+        return spaces.Box(-1.0, 1.0, shape=(size,), dtype=np.float32)
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return spaces.Discrete(2 if agent == "agent_0" else 4)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {agent: np.full(self.observation_space(agent).shape, 0.1 * self.t, dtype=np.float32) for agent in self.agents}
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self.agents = list(self.possible_agents)
+        self.t = 0
+        return self._obs(), {agent: {} for agent in self.agents}
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        for agent, action in actions.items():
+            if not self.action_space(agent).contains(int(action)):
+                raise ValueError(f"{agent} got action {action}, outside {self.action_space(agent)}")
+        rewards = {agent: float(int(actions[agent]) == 0) for agent in self.agents}
+        self.t += 1
+        done = self.t >= self.max_cycles
+        terminations = dict.fromkeys(self.agents, False)
+        truncations = dict.fromkeys(self.agents, done)
+        observations = self._obs()
+        infos = {agent: {} for agent in self.agents}
+        if done:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
