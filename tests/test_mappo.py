@@ -39,6 +39,7 @@ class TargetMatchEnv(ParallelEnv):
     ) -> None:
         self.possible_agents = ["agent_0", "agent_1", "agent_2"]
         self.agents: list[str] = []
+        self.render_mode = None
         self.max_steps = max_steps
         self.die_agent = die_agent
         self.die_step = die_step
