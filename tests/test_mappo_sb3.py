@@ -140,6 +140,16 @@ def test_callbacks_that_do_not_apply_are_refused():
         model.learn(10, callback=EvalCallback(make_vec_env("CartPole-v1")))
     with pytest.raises(ValueError, match=r"LagrangianCallback.*own multiplier"):
         model.learn(10, callback=[model.lagrangian_callback])
+    # found inside nested CallbackLists too (sb3_lazyact.common.training.walk_callbacks)
+    with pytest.raises(ValueError, match=r"LagrangianCallback.*own multiplier"):
+        model.learn(10, callback=CallbackList([CallbackList([model.lagrangian_callback])]))
+    assert model.num_timesteps == 0
+
+
+def test_tensorboard_run_is_named_after_the_algorithm(tmp_path):
+    make_model(tensorboard_log=str(tmp_path)).learn(8)
+    make_model(tensorboard_log=str(tmp_path)).learn(8, tb_log_name="spread")
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["LazyMAPPO_1", "spread_1"]
 
 
 def test_cnn_policy_trains_on_an_image_parallel_env_and_deploys(tmp_path):

@@ -1,15 +1,20 @@
-"""What every lazy algorithm trains and logs: parameter groups, the multiplier's read-outs and ``lazyact/*``."""
+"""What every lazy algorithm trains and logs: parameter groups, the multiplier's read-outs, ``lazyact/*``, and the
+SB3 ``learn`` entry point with its callbacks."""
 
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 from torch import nn
 
 from sb3_lazyact.common.lagrangian import LagrangianCallback, skip_ratio
 from sb3_lazyact.common.losses import LossCoefficients
+
+SelfLazyAlgorithm = TypeVar("SelfLazyAlgorithm", bound="LazyAlgorithmMixin")
 
 # The last layers that trainable="heads" fine-tunes (plus log_std for continuous actions)
 HEAD_NAMES = ("skip_net", "action_net", "value_net", "cost_value_net")
@@ -91,6 +96,24 @@ def record_lazyact(
     logger.record("lazyact/cost_value_loss", safe_mean(cost_value_losses))
 
 
+def walk_callbacks(callbacks: list[BaseCallback]) -> list[BaseCallback]:
+    """
+    :param callbacks: Callbacks given to ``learn``
+    :return: The callbacks and, recursively, those inside ``CallbackList`` s and event callbacks (an
+        ``EvalCallback``'s ``callback`` / ``callback_on_new_best``), parents before their children
+    """
+    found = []
+    for callback in callbacks:
+        found.append(callback)
+        children = list(getattr(callback, "callbacks", []) or [])
+        for name in ("callback", "callback_on_new_best"):
+            child = getattr(callback, name, None)
+            if isinstance(child, BaseCallback):
+                children.append(child)
+        found.extend(walk_callbacks(children))
+    return found
+
+
 class LazyAlgorithmMixin:
     """
     The read-outs and settings that make an algorithm lazy, shared by :class:`sb3_lazyact.LazyPPO` and
@@ -170,4 +193,50 @@ class LazyAlgorithmMixin:
             self._num_decisions,
             self._n_gradient_steps,
             cost_value_losses,
+        )
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        # The decision count restarts with SB3's step count
+        if reset_num_timesteps:
+            self._num_decisions = 0
+        return super()._setup_learn(  # type: ignore[misc]
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+
+    def learn(
+        self: SelfLazyAlgorithm,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfLazyAlgorithm:
+        """
+        Train for ``total_timesteps`` primitive steps of the (vectorised) env, rounded up to whole rollouts, as
+        SB3's ``learn``. With ``reset_num_timesteps=False`` training resumes where it stopped: the envs, the pending
+        decisions, the counters, alpha and the optimiser carry on.
+
+        :param total_timesteps: Primitive steps (summed over the env copies)
+        :param callback: SB3 callback(s), called once per step of the vectorised env
+        :param log_interval: Dump the logger every ``log_interval`` rollouts
+        :param tb_log_name: TensorBoard run name (default: the class name, e.g. ``"LazyMAPPO"``)
+        :param reset_num_timesteps: Restart the step and decision counters and the envs
+        :param progress_bar: Show SB3's progress bar (tqdm and rich), in primitive steps
+        :return: self
+        """
+        return super().learn(  # type: ignore[misc]
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=type(self).__name__ if tb_log_name is None else tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
         )

@@ -24,7 +24,7 @@ from sb3_lazyact.common.lagrangian import LagrangianCallback, PIDLagrangianCallb
 from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
-from sb3_lazyact.common.training import LazyAlgorithmMixin, set_learning_rate
+from sb3_lazyact.common.training import LazyAlgorithmMixin, set_learning_rate, walk_callbacks
 from sb3_lazyact.common.validation import (
     check_finite_step,
     check_int_at_least,
@@ -906,19 +906,19 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self._record_lazyact(data["primitive_steps"], losses.cost_value_losses)
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        for candidate in callback if isinstance(callback, list) else [callback]:
-            for found in [candidate, *getattr(candidate, "callbacks", [])]:
-                if isinstance(found, EvalCallback):
-                    raise TypeError(
-                        "EvalCallback evaluates on a gymnasium VecEnv, which a LazyMAPPO model does not act in; evaluate "
-                        "with a callback that calls sb3_lazyact.mappo.evaluate_lazy_mappo(self.model, env_fn) every N "
-                        "steps (its _on_step), or with evaluate_lazy_mappo after learn"
-                    )
-                if isinstance(found, LagrangianCallback):
-                    raise ValueError(
-                        "callback includes a LagrangianCallback: a LazyMAPPO has its own multiplier "
-                        "(model.lagrangian_callback, built from its alpha_* arguments); leave it out of callback"
-                    )
+        given = callback if isinstance(callback, list) else [callback] if isinstance(callback, BaseCallback) else []
+        for found in walk_callbacks(given):
+            if isinstance(found, EvalCallback):
+                raise TypeError(
+                    "EvalCallback evaluates on a gymnasium VecEnv, which a LazyMAPPO model does not act in; evaluate "
+                    "with a callback that calls sb3_lazyact.mappo.evaluate_lazy_mappo(self.model, env_fn) every N "
+                    "steps (its _on_step), or with evaluate_lazy_mappo after learn"
+                )
+            if isinstance(found, LagrangianCallback):
+                raise ValueError(
+                    "callback includes a LagrangianCallback: a LazyMAPPO has its own multiplier "
+                    "(model.lagrangian_callback, built from its alpha_* arguments); leave it out of callback"
+                )
         return super()._init_callback(callback, progress_bar)
 
     def _setup_learn(
@@ -929,8 +929,6 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
-        if reset_num_timesteps:
-            self._num_decisions = 0
         if self._needs_reset:
             self._last_obs = None  # a loaded model: its copies start afresh
         # SB3 resets the pool (all copies, seeded by set_random_seed) when it restarts the count or has no observations
@@ -939,37 +937,6 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if resets:
             self._start_episodes()
         return result
-
-    def learn(
-        self: SelfLazyMAPPO,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 1,
-        tb_log_name: str = "LazyMAPPO",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfLazyMAPPO:
-        """
-        Train for ``total_timesteps`` primitive steps of the vectorised env (rounded up to whole rollouts), as SB3's
-        ``learn``. With ``reset_num_timesteps=False`` training resumes exactly where it stopped: the env copies, the
-        pending decisions, the counters, alpha and the optimiser carry on.
-
-        :param total_timesteps: Primitive steps (summed over the env copies)
-        :param callback: SB3 callback(s), called once per primitive step of the vectorised env
-        :param log_interval: Dump the logger every ``log_interval`` rollouts
-        :param tb_log_name: TensorBoard run name
-        :param reset_num_timesteps: Restart the step and decision counters and the envs
-        :param progress_bar: Show SB3's progress bar (tqdm and rich), in primitive steps
-        :return: self
-        """
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
 
     # ------------------------------------------------------------------ acting, saving and loading
     def predict(  # type: ignore[override]
