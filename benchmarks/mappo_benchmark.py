@@ -7,6 +7,11 @@ same budget of primitive steps B (``--timesteps``):
 - ``LazyMAPPO scratch``: B steps from a fresh model;
 - ``LazyMAPPO fine-tuned``: ``LazyMAPPO.from_mappo`` of the MAPPO snapshot at B/2, then B/2 constrained steps.
 
+``n_steps`` (100) is the MAPPO's rollout in primitive steps per agent; the lazy rows get it converted to decisions
+at their target (``round(100 * (1 - eps))`` decisions per agent, ``decisions_per_rollout``), so every rollout spans
+about 100 primitive steps once the policy skips at the target; ``--set n_steps=...`` gives it in the same primitive
+unit. ``batch_size`` (800) counts decisions in every row.
+
 Each model is evaluated on the raw env with per-agent action queues (``evaluate_lazy_mappo``, which
 ``evaluate_lazy_policy`` calls for LazyMAPPO models; 100 deterministic episodes on seeded resets,
 50 stochastic). Training curves (training episode return, training skip ratio and alpha
@@ -32,8 +37,11 @@ from mpe2 import simple_spread_v3
 
 from benchmarks.common import RESULTS_DIR, write_results
 from sb3_lazyact import LazyMAPPO
+from sb3_lazyact.common.semi_mdp import decisions_per_rollout
 from sb3_lazyact.mappo import evaluate_lazy_mappo, plot_decision_grid
 
+# The MAPPO's settings; n_steps is its rollout in primitive steps per agent (one decision each), converted to
+# decisions at the target for the lazy rows (decisions_per_rollout; from_mappo converts it likewise)
 TRAIN_KWARGS: dict[str, Any] = dict(
     n_envs=8,
     n_steps=100,
@@ -133,7 +141,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     for target in job["targets"]:
         if job.get("scratch", True):
             start = time.perf_counter()
-            scratch = LazyMAPPO("MlpPolicy", env_fn, target_skip_ratio=target, seed=seed, **kwargs, **LAZY_KWARGS)
+            scratch_kwargs = {**kwargs, "n_steps": decisions_per_rollout(kwargs["n_steps"], target)}
+            scratch = LazyMAPPO("MlpPolicy", env_fn, target_skip_ratio=target, seed=seed, **scratch_kwargs, **LAZY_KWARGS)
             finish(
                 "LazyMAPPO scratch",
                 target,

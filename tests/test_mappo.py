@@ -130,6 +130,13 @@ def test_test_env_passes_the_parallel_api_test():
     parallel_api_test(TargetMatchEnv(mask_in_obs=True), num_cycles=30)
 
 
+def test_rollout_defaults_are_primitive_steps_converted_to_decisions_at_the_target():
+    # 128 primitive steps: round(128 * 0.6) decisions at eps 0.4
+    assert make_model(n_steps=None).n_steps == 128
+    assert make_model(n_steps=None, target_skip_ratio=0.4).n_steps == 77
+    assert make_model(n_steps=None, target_skip_ratio=0.6).n_steps == 51
+
+
 def test_bad_inputs():
     with pytest.raises(ValueError, match=r"agent_1.*Discrete\(4\).*pad_action_space_v0"):
         LazyMAPPO("MlpPolicy", lambda: TargetMatchEnv(hetero=True), n_envs=1)
@@ -510,7 +517,10 @@ def test_from_mappo_starts_acting_as_the_pretrained_mappo_and_fine_tunes(tmp_pat
     lazy = LazyMAPPO.from_mappo(
         str(tmp_path / "mappo.pt"), env_fn, max_skip=2, target_skip_ratio=0.4, initial_no_skip_prob=0.99
     )
-    assert lazy.max_skip == 2 and lazy.n_steps == 12 and lazy.learning_rate == 3e-3 and lazy.num_timesteps == 0
+    assert lazy.max_skip == 2 and lazy.learning_rate == 3e-3 and lazy.num_timesteps == 0
+    # the MAPPO's 12 steps in decisions at eps 0.4: round(12 * 0.6); the mini-batch counts decisions in both
+    assert (lazy.n_steps, lazy.batch_size) == (7, 8)
+    assert LazyMAPPO.from_mappo(mappo, env_fn, target_skip_ratio=0.4, n_steps=12).n_steps == 12
     observations = th.as_tensor(np.eye(3, dtype=np.float32))
     with th.no_grad():
         pretrained = mappo.policy.distribution(observations)

@@ -6,7 +6,13 @@ import torch as th
 from torch import nn
 
 from sb3_lazyact import evaluate_lazy_policy
-from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
+from sb3_lazyact.common.semi_mdp import (
+    bootstrap_truncation,
+    decision_cost,
+    decisions_at_target,
+    decisions_per_rollout,
+    rollout_batch_size,
+)
 from sb3_lazyact.common.training import lazy_parameter_groups, set_learning_rate, trainable_parameters
 from sb3_lazyact.common.validation import check_lazy_settings
 
@@ -54,6 +60,25 @@ class TinyLazyPolicy(nn.Module):
         self.value_net = nn.Linear(4, 1)
         self.cost_value_net = nn.Linear(4, 1)
         self.log_std = nn.Parameter(th.zeros(2)) if continuous else None
+
+
+def test_decisions_per_rollout_by_hand():
+    assert decisions_per_rollout(100, 0.0) == 100
+    assert decisions_per_rollout(100, 0.4) == 60 and decisions_per_rollout(128, 0.4) == 77  # round(76.8)
+    assert decisions_per_rollout(1, 0.8) == 1  # at least one decision
+
+
+def test_decisions_at_target_by_hand():
+    assert decisions_at_target(2048, 64, 0.0) == (2048, 64)
+    assert decisions_at_target(128, 256, 0.4) == (77, 154)  # round(76.8), round(153.6)
+    assert decisions_at_target(256, 32, 0.8) == (51, 6)
+    assert decisions_at_target(3, 2, 0.6) == (1, 2)  # at least one decision and a mini-batch of two
+
+
+def test_rollout_batch_size_caps_at_the_rollout():
+    assert rollout_batch_size(51, 6, 8) == 48  # CartPole's 256 of 8 x 32 at eps 0.8
+    assert rollout_batch_size(40, 6, 8) == 40
+    assert rollout_batch_size(51, 1, 1) == 2
 
 
 def test_heads_freeze_the_body_and_the_skip_head_gets_its_own_group():

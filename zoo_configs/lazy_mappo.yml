@@ -2,9 +2,10 @@
 # format. rl-zoo cannot train multi-agent envs, so sb3_lazyact.zoo trains these itself with rl-zoo's flags and
 # log layout. Env ids: a module with parallel_env (mpe2 or PettingZoo), e.g. simple_spread_v3.
 # Rollout, optimiser and multiplier settings as in benchmarks/mappo_benchmark.py (which also biases the
-# initial skip head to k = 0). The paper's multi-agent targets are 0.2 and 0.4:
-# this file uses 0.4; for 0.2 add
-#   -params target_skip_ratio:0.2
+# initial skip head to k = 0). n_steps counts decisions per agent: 60 is the benchmark's 100 primitive steps at
+# the target, round(100 * (1 - eps)) (decisions_per_rollout in sb3_lazyact/common/semi_mdp.py). The paper's
+# multi-agent targets are 0.2 and 0.4: this file uses 0.4; for 0.2 add
+#   -params target_skip_ratio:0.2 n_steps:80
 
 simple_spread_v3:
   env_kwargs:
@@ -14,7 +15,7 @@ simple_spread_v3:
   n_envs: 8
   n_timesteps: !!float 2e6
   policy: 'MlpPolicy'
-  n_steps: 100
+  n_steps: 60
   batch_size: 800
   n_epochs: 5
   learning_rate: !!float 7e-4

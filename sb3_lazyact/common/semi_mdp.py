@@ -1,7 +1,9 @@
-"""What a lazy decision is worth: its constraint cost and the bootstrap of a decision cut by truncation.
+"""What a lazy decision is worth and spans: its constraint cost, the bootstrap of a decision cut by truncation, and
+the conversion of rollout sizes from primitive steps to decisions.
 
-Pure functions shared by every lazy algorithm (:class:`sb3_lazyact.LazyPPO`, :class:`sb3_lazyact.LazyMAPPO`); they
-work elementwise on floats and numpy arrays alike and keep the caller's dtypes (no conversion happens here).
+Pure functions shared by every lazy algorithm (:class:`sb3_lazyact.LazyPPO`, :class:`sb3_lazyact.LazyMAPPO`); the
+cost and bootstrap work elementwise on floats and numpy arrays alike and keep the caller's dtypes (no conversion
+happens here).
 """
 
 from typing import TypeVar
@@ -52,3 +54,47 @@ def bootstrap_truncation(
     if cost_horizon == "discounted":
         cost = cost + discount * cost_value
     return reward, cost
+
+
+def decisions_per_rollout(primitive_steps: int, target_skip_ratio: float) -> int:
+    """
+    Convert a rollout length given in primitive steps (a PPO's or a MAPPO's ``n_steps``, where one step is one
+    decision) to the ``n_steps`` of a lazy algorithm, which counts decisions: at the target a decision spans
+    ``1 / (1 - eps)`` primitive steps, so ``max(1, round(primitive_steps * (1 - eps)))`` decisions span about
+    ``primitive_steps`` once the policy skips at the target.
+
+    :param primitive_steps: Rollout length in primitive steps (per env; for LazyMAPPO per agent of each env copy)
+    :param target_skip_ratio: eps
+    :return: ``n_steps`` in decisions
+    """
+    return max(1, round(primitive_steps * (1.0 - target_skip_ratio)))
+
+
+def decisions_at_target(primitive_steps: int, batch_size: int, target_skip_ratio: float) -> tuple[int, int]:
+    """
+    LazyPPO's conversion of a PPO's rollout length and mini-batch size (primitive steps) to decisions: ``n_steps``
+    by :func:`decisions_per_rollout`, and the mini-batch scaled by the same factor ``1 - eps`` (at least 2), which
+    keeps the number of mini-batches per epoch.
+
+    :param primitive_steps: The PPO's ``n_steps``
+    :param batch_size: The PPO's ``batch_size``
+    :param target_skip_ratio: eps
+    :return: ``(n_steps, batch_size)`` in decisions
+    """
+    return (
+        decisions_per_rollout(primitive_steps, target_skip_ratio),
+        max(2, round(batch_size * (1.0 - target_skip_ratio))),
+    )
+
+
+def rollout_batch_size(batch_size: int, n_steps: int, n_streams: int) -> int:
+    """
+    A converted mini-batch capped at the rollout it is drawn from (rounding in :func:`decisions_at_target` could
+    make it larger: CartPole's 256 of 8 envs x 32 steps becomes 51 of 8 x 6 decisions at eps 0.8).
+
+    :param batch_size: Converted mini-batch size (decisions)
+    :param n_steps: Decisions per stream per rollout
+    :param n_streams: Decision streams of a rollout (envs)
+    :return: ``min(batch_size, max(2, n_steps * n_streams))``
+    """
+    return min(batch_size, max(2, n_steps * n_streams))

@@ -20,10 +20,15 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import explained_variance, safe_mean
 
-from sb3_lazyact.common.lagrangian import LagrangianCallback, PIDLagrangianCallback, make_lagrangian_callback
+from sb3_lazyact.common.lagrangian import (
+    LagrangianCallback,
+    PIDLagrangianCallback,
+    check_target_skip_ratio,
+    make_lagrangian_callback,
+)
 from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
-from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
+from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_per_rollout
 from sb3_lazyact.common.training import LazyAlgorithmMixin, set_learning_rate, walk_callbacks
 from sb3_lazyact.common.validation import (
     check_finite_step,
@@ -58,6 +63,10 @@ INHERITED_ARGUMENTS = (
     "use_agent_id",
     "seed",
 )
+
+# LazyMAPPO's default rollout in primitive steps per agent of each env copy: n_steps defaults to it converted to
+# decisions at the target (decisions_per_rollout), as LazyPPO's default n_steps is SB3 PPO's
+MAPPO_N_STEPS = 128
 
 # What a LazyMAPPO zip restores besides the constructor arguments and the weights: the counters and statistics
 RESTORED_STATE = (
@@ -229,7 +238,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param alpha_kd: Derivative gain of the PID Lagrangian
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
-    :param n_steps: Decisions per agent of each env copy per rollout
+    :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
+        converted to decisions at the target, ``max(1, round(128 * (1 - eps)))`` (see
+        :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`, the rule of LazyPPO's default), so that a rollout
+        spans about 128 primitive steps once the policy skips at the target. A rollout length in primitive steps (a
+        MAPPO's) converts the same way: ``decisions_per_rollout(primitive_steps, eps)``
     :param batch_size: Decisions per mini-batch
     :param n_epochs: Epochs per rollout
     :param gamma: Discount per primitive step
@@ -277,7 +290,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         alpha_kd: float = 0.0,
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
-        n_steps: int = 128,
+        n_steps: int | None = None,
         batch_size: int = 256,
         n_epochs: int = 5,
         gamma: float = 0.99,
@@ -307,8 +320,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         check_gamma(gamma)
         check_int_at_least("n_envs", n_envs, 1, "env copies")
         check_int_at_least("num_workers", num_workers, 0, "worker processes; 0 steps the env copies in this process")
+        target_skip_ratio = check_target_skip_ratio(target_skip_ratio, self.max_skip)
+        if n_steps is None:
+            n_steps = decisions_per_rollout(MAPPO_N_STEPS, target_skip_ratio)
         check_int_at_least("n_steps", n_steps, 1, "decisions per agent of each env copy per rollout")
-        check_int_at_least("batch_size", batch_size, 2)
+        check_int_at_least("batch_size", batch_size, 2, "decisions per mini-batch")
         check_ppo_arguments(
             learning_rate if not callable(learning_rate) else learning_rate(1.0),
             n_epochs,
@@ -471,7 +487,12 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
         Hyperparameters (``n_envs``, learning rate, rollout and PPO settings, ``normalize_value``, ``use_agent_id``,
         ``seed``, ``policy_kwargs``, the policy class) default to the MAPPO's; ``kwargs`` override them and pass any
-        other argument.
+        other argument. The MAPPO's ``n_steps`` counts primitive steps (one decision per agent-step), the new
+        model's decisions, so it is converted at the target as :meth:`LazyPPO.from_ppo <sb3_lazyact.LazyPPO.from_ppo>`
+        converts a PPO's: ``n_steps = max(1, round(mappo.n_steps * (1 - eps)))`` (see
+        :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`). ``batch_size`` counts decisions in both and is
+        kept (LazyPPO scales a PPO's by ``1 - eps``; on simple_spread a mini-batch of 480 instead of 800 decisions
+        left the return below the learning test's bar at the same budget, one seed).
 
         :param mappo_model: The pre-trained model (``max_skip=0``) or its path
         :param env_fn: Returns a new ParallelEnv (the kind the MAPPO was trained on)
@@ -490,6 +511,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 f"mappo_model must be a MAPPO pre-trained without skipping (max_skip=0), got max_skip={mappo_model.max_skip}"
             )
         arguments = {name: getattr(mappo_model, name) for name in INHERITED_ARGUMENTS}
+        # The MAPPO makes one decision per agent-step, so its n_steps counts primitive steps: at the target a decision
+        # spans 1 / (1 - eps) of them (as from_ppo converts a PPO's)
+        arguments["n_steps"] = decisions_per_rollout(
+            mappo_model.n_steps, check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
+        )
         policy_kwargs = dict(mappo_model.policy_kwargs or {})
         policy_kwargs.update(kwargs.pop("policy_kwargs", None) or {})
         policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
