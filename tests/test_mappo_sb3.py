@@ -146,10 +146,15 @@ def test_callbacks_that_do_not_apply_are_refused():
     assert model.num_timesteps == 0
 
 
-def test_tensorboard_run_is_named_after_the_algorithm(tmp_path):
-    make_model(tensorboard_log=str(tmp_path)).learn(8)
+def test_tensorboard_run_is_named_after_the_algorithm_and_counters_restart_with_learn(tmp_path):
+    model = make_model(tensorboard_log=str(tmp_path)).learn(8)
     make_model(tensorboard_log=str(tmp_path)).learn(8, tb_log_name="spread")
     assert sorted(path.name for path in tmp_path.iterdir()) == ["LazyMAPPO_1", "spread_1"]
+    first = model.num_decisions
+    model.learn(8, reset_num_timesteps=False)
+    resumed = model.num_decisions
+    model.learn(8)
+    assert 0 < first < resumed and model.num_decisions < resumed
 
 
 def test_cnn_policy_trains_on_an_image_parallel_env_and_deploys(tmp_path):

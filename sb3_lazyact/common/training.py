@@ -195,21 +195,6 @@ class LazyAlgorithmMixin:
             cost_value_losses,
         )
 
-    def _setup_learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        reset_num_timesteps: bool = True,
-        tb_log_name: str = "run",
-        progress_bar: bool = False,
-    ) -> tuple[int, BaseCallback]:
-        # The decision count restarts with SB3's step count
-        if reset_num_timesteps:
-            self._num_decisions = 0
-        return super()._setup_learn(  # type: ignore[misc]
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
-        )
-
     def learn(
         self: SelfLazyAlgorithm,
         total_timesteps: int,
@@ -232,6 +217,8 @@ class LazyAlgorithmMixin:
         :param progress_bar: Show SB3's progress bar (tqdm and rich), in primitive steps
         :return: self
         """
+        if reset_num_timesteps:  # the decision count restarts with SB3's step count
+            self._num_decisions = 0
         return super().learn(  # type: ignore[misc]
             total_timesteps=total_timesteps,
             callback=callback,
