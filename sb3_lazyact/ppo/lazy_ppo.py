@@ -46,8 +46,8 @@ from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import action_mask_size, get_action_masks, is_masking_supported
 from sb3_lazyact.common.policies import LazyActorCriticPolicy, default_skip_initialisation
-from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost
-from sb3_lazyact.common.training import LazyAlgorithmMixin, lazy_parameter_groups, set_learning_rate
+from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_at_target, rollout_batch_size
+from sb3_lazyact.common.training import LazyAlgorithmMixin, walk_callbacks
 from sb3_lazyact.common.validation import (
     check_choice,
     check_finite_step,
@@ -84,35 +84,6 @@ PPO_INHERITED_ARGUMENTS = (
 # SB3 PPO's defaults, in primitive steps; LazyPPO's defaults are these converted to decisions at the target
 SB3_PPO_N_STEPS = 2048
 SB3_PPO_BATCH_SIZE = 64
-
-
-def decisions_at_target(primitive_steps: int, batch_size: int, target_skip_ratio: float) -> tuple[int, int]:
-    """
-    Convert a PPO's rollout length and mini-batch size (primitive steps) to decisions: at the target a decision
-    spans ``1 / (1 - eps)`` primitive steps, so ``n_steps = max(1, round(primitive_steps * (1 - eps)))`` decisions
-    span about ``primitive_steps`` once the policy skips at the target, and the mini-batch is scaled by the same
-    factor (at least 2), which keeps the number of mini-batches per epoch.
-
-    :param primitive_steps: The PPO's ``n_steps``
-    :param batch_size: The PPO's ``batch_size``
-    :param target_skip_ratio: eps
-    :return: ``(n_steps, batch_size)`` in decisions
-    """
-    decision_fraction = 1.0 - target_skip_ratio
-    return max(1, round(primitive_steps * decision_fraction)), max(2, round(batch_size * decision_fraction))
-
-
-def rollout_batch_size(batch_size: int, n_steps: int, n_envs: int) -> int:
-    """
-    A converted mini-batch capped at the rollout it is drawn from (rounding in :func:`decisions_at_target` could
-    make it larger: CartPole's 256 of 8 envs x 32 steps becomes 51 of 8 x 6 decisions at eps 0.8).
-
-    :param batch_size: Converted mini-batch size (decisions)
-    :param n_steps: Decisions per env per rollout
-    :param n_envs: Envs
-    :return: ``min(batch_size, max(2, n_steps * n_envs))``
-    """
-    return min(batch_size, max(2, n_steps * n_envs))
 
 
 _PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
@@ -214,8 +185,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (its gradient carries
         a weaker signal than the action head's: the effect of a skip length shows only in later rewards)
     :param n_steps: Decisions per env per rollout; default SB3 PPO's 2048 primitive steps converted to decisions at
-        the target, ``round(2048 * (1 - eps))`` (see :func:`decisions_at_target`), so that at eps 0 a LazyPPO
-        collects the rollouts of SB3's default PPO
+        the target, ``round(2048 * (1 - eps))`` (see :func:`~sb3_lazyact.common.semi_mdp.decisions_at_target`), so
+        that at eps 0 a LazyPPO collects the rollouts of SB3's default PPO
     :param batch_size: Decisions per mini-batch; default SB3 PPO's 64 scaled the same way (at least 2)
     (the other parameters are those of SB3's ``PPO``)
     """
@@ -510,25 +481,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 f"encodes max_skip={self.policy.max_skip}"
             )
         self.policy = self.policy.to(self.device)
-        self._apply_trainable()
+        self._build_lazy_optimizer()
         self.clip_range = FloatSchedule(self.clip_range)
         if self.clip_range_vf is not None:
             self.clip_range_vf = FloatSchedule(self.clip_range_vf)
-
-    def _apply_trainable(self) -> None:
-        # Freeze what ``trainable`` leaves out; a new optimiser with the skip head's learning-rate group
-        groups = lazy_parameter_groups(self.policy, self.trainable, self.skip_lr_scale)
-        self.policy.optimizer = self.policy.optimizer_class(  # type: ignore[call-arg]
-            groups, lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
-        )
-        set_learning_rate(self.policy.optimizer, self.lr_schedule(1))
-
-    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
-        """Set the scheduled learning rate, times ``skip_lr_scale`` for the skip head's parameter group."""
-        learning_rate = self.lr_schedule(self._current_progress_remaining)
-        self.logger.record("train/learning_rate", learning_rate)
-        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
-            set_learning_rate(optimizer, learning_rate)
 
     def decision_costs(self, infos: list[dict[str, Any]], primitive_steps: np.ndarray) -> np.ndarray:
         """
@@ -762,10 +718,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         :return: The callbacks to run after the multiplier
         """
         kept = [callback for callback in callbacks if callback is not self.lagrangian_callback]
-        for callback in _walk_callbacks(kept):
+        for callback in walk_callbacks(kept):
             if isinstance(callback, CallbackList):
                 callback.callbacks = [c for c in callback.callbacks if c is not self.lagrangian_callback]
-        for callback in _walk_callbacks(kept):
+        for callback in walk_callbacks(kept):
             if isinstance(callback, LagrangianCallback):
                 raise ValueError(
                     "callback includes a LagrangianCallback that is not the model's own multiplier: a LazyPPO has "
@@ -808,17 +764,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         one (an env without masks trains unmasked, where MaskablePPO would refuse it). Whatever it is set to, the
         ``LazyActWrapper`` cuts a repeat whose action the env's mask rules out.
         """
-        if reset_num_timesteps:
-            self._num_decisions = 0
         self._use_masking = use_masking
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     def predict(  # type: ignore[override]
         self,
@@ -1015,7 +962,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 f"action_space mismatch: the PPO acts in {ppo_inner}, the env's LazyAct space is {model.action_space}"
             )
         copy_ppo_weights(ppo_policy, model.policy)
-        model._apply_trainable()
+        model._build_lazy_optimizer()
         return model
 
 
@@ -1073,20 +1020,6 @@ def read_model_data(
 def _policy_name(data: dict[str, Any]) -> str:
     policy_class = data.get("policy_class")
     return getattr(policy_class, "__name__", str(policy_class))
-
-
-def _walk_callbacks(callbacks: list[BaseCallback]) -> list[BaseCallback]:
-    # The callbacks and, recursively, those inside CallbackLists and event callbacks (EvalCallback's children)
-    found = []
-    for callback in callbacks:
-        found.append(callback)
-        children = list(getattr(callback, "callbacks", []) or [])
-        for name in ("callback", "callback_on_new_best"):
-            child = getattr(callback, name, None)
-            if isinstance(child, BaseCallback):
-                children.append(child)
-        found.extend(_walk_callbacks(children))
-    return found
 
 
 def _carry_observation_statistics(ppo_normalizer: VecNormalize, env: VecEnv) -> VecNormalize:
