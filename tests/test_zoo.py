@@ -96,8 +96,8 @@ def test_fine_tune_from_an_rl_zoo_ppo(tmp_path):
     ppo_zip = tmp_path / "ppo" / "CartPole-v1_1" / "CartPole-v1.zip"
     zoo("train", "--algo", "lazy_ppo", "--env", "CartPole-v1", "-f", str(tmp_path), *TINY, "--pretrained-ppo", str(ppo_zip))
     model = LazyPPO.load(tmp_path / "lazy_ppo" / "CartPole-v1_1" / "CartPole-v1.zip")
-    # from_ppo's skip-head start (at the target by default), not SB3's orthogonal init
-    assert model.trainable == "heads" and (model.policy.initial_no_skip_prob, model.policy.initial_skip_ratio) != (None, None)
+    # from_ppo's defaults (the whole network trains) and skip-head start (at the target), not SB3's orthogonal init
+    assert model.trainable == "all" and (model.policy.initial_no_skip_prob, model.policy.initial_skip_ratio) != (None, None)
 
 
 def test_unknown_algo_and_env(tmp_path):
