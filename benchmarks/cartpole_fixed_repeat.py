@@ -9,31 +9,14 @@ skip ratio without adapting its skips to the state.
 
 import argparse
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
 from benchmarks.common import write_results
+from benchmarks.frontier import FixedRepeat
 from sb3_lazyact.common.evaluation import evaluate_lazy_policy
-
-
-class FixedRepeat(gym.Wrapper):
-    """Hold every action for ``repeat`` primitive steps (fewer at the end of an episode), summing rewards."""
-
-    def __init__(self, env: gym.Env, repeat: int) -> None:
-        super().__init__(env)
-        self.repeat = repeat
-
-    def step(self, action):  # type: ignore[no-untyped-def]
-        total = 0.0
-        for _ in range(self.repeat):
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            total += float(reward)
-            if terminated or truncated:
-                break
-        return obs, total, terminated, truncated, info
 
 
 def main() -> None:
