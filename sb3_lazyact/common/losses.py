@@ -1,4 +1,5 @@
-"""The loss LazyPPO and LazyMAPPO share: factored clipped policy loss, two entropies, two value losses."""
+"""The losses of the lazy algorithms: the factored clipped policy loss LazyPPO and LazyMAPPO share, LazyIMPALA's
+policy-gradient loss on V-trace advantages; two entropies and two value losses in each."""
 
 from typing import NamedTuple, Protocol
 
@@ -200,6 +201,69 @@ def lazy_ppo_loss(
         + coefficients.cost_vf_coef * cost_value_loss
     )
     return LazyLoss(loss, policy_loss, value_loss, cost_value_loss, entropy_loss, skip_entropy_loss, clip_fractions)
+
+
+def lazy_policy_gradient_loss(
+    skip_log_prob: th.Tensor,
+    action_log_prob: th.Tensor,
+    skip_entropy: th.Tensor,
+    action_entropy: th.Tensor,
+    values: th.Tensor,
+    cost_values: th.Tensor,
+    advantages: th.Tensor,
+    cost_advantages: th.Tensor,
+    value_targets: th.Tensor,
+    cost_value_targets: th.Tensor,
+    alpha: float,
+    coefficients: LossCoefficients,
+) -> LazyLoss:
+    """
+    The LazyAct actor-critic loss of one batch of off-policy-corrected decisions (LazyIMPALA's, with V-trace
+    advantages and targets, see :func:`sb3_lazyact.common.buffers.semi_mdp_vtrace`):
+
+    ``L = L_pi + ent_coef * (-H_a) + skip_ent_coef * (-H_k) + vf_coef * MSE(vs, V) + cost_vf_coef * MSE(vs_C, C)``.
+
+    Factored (``coefficients.factored``): ``L_pi = -mean(log pi_k(k | s) A_L) - mean(log pi_a(a | s, k) A_R)``,
+    ``A_L`` the Lagrangian advantage of :func:`lagrangian_advantage` (the skip factor carries the constraint, the
+    action factor the reward alone, as in :func:`lazy_ppo_loss`); otherwise ``-mean(log pi(k, a | s) A_L)``. With
+    ``normalize_advantage`` the reward advantage of the action factor is standardised over the batch
+    (``lagrangian_scale`` decides the units of ``A_L``). The advantages and targets carry no gradient.
+    ``coefficients.clip_range`` is unused (no ratio is clipped: V-trace truncates the importance weights).
+
+    :param skip_log_prob: ``log pi_k(k | s)`` under the current policy
+    :param action_log_prob: ``log pi_a(a | s, k)`` under the current policy
+    :param skip_entropy: Entropy of the skip factor, per decision
+    :param action_entropy: Entropy of the action factor, per decision
+    :param values: V under the current critic, shape ``(batch,)``
+    :param cost_values: C under the current critic, shape ``(batch,)``
+    :param advantages: Policy-gradient advantages of the reward, A_R
+    :param cost_advantages: Policy-gradient advantages of the cost, A_C (in inferences)
+    :param value_targets: Targets of the reward critic (V-trace's vs)
+    :param cost_value_targets: Targets of the cost critic
+    :param alpha: The Lagrange multiplier
+    :param coefficients: Loss weights and the units of alpha
+    :return: The loss and its parts (no clip fractions)
+    """
+    advantages = advantages.detach()
+    cost_advantages = cost_advantages.detach()
+    lagrangian_advantages = lagrangian_advantage(advantages, cost_advantages, alpha, coefficients.lagrangian_scale)
+    if coefficients.factored:
+        reward_advantages = standardize(advantages) if coefficients.normalize_advantage else advantages
+        policy_loss = -(skip_log_prob * lagrangian_advantages).mean() - (action_log_prob * reward_advantages).mean()
+    else:
+        policy_loss = -((skip_log_prob + action_log_prob) * lagrangian_advantages).mean()
+    value_loss = F.mse_loss(value_targets.detach(), values)
+    cost_value_loss = F.mse_loss(cost_value_targets.detach(), cost_values)
+    entropy_loss = -th.mean(action_entropy)
+    skip_entropy_loss = -th.mean(skip_entropy)
+    loss = (
+        policy_loss
+        + coefficients.ent_coef * entropy_loss
+        + coefficients.skip_ent_coef * skip_entropy_loss
+        + coefficients.vf_coef * value_loss
+        + coefficients.cost_vf_coef * cost_value_loss
+    )
+    return LazyLoss(loss, policy_loss, value_loss, cost_value_loss, entropy_loss, skip_entropy_loss, [])
 
 
 class LossLog:
