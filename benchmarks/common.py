@@ -19,6 +19,7 @@ PACKAGES = (
     "mpe2",
     "minatar",
     "ale-py",
+    "ray",
 )
 
 

@@ -106,6 +106,25 @@ def make_raw_env(env_id: str, seed: int | None = None) -> Any:
     return vec_env
 
 
+def load_lazy_model(path: str) -> Any:
+    """
+    Load a single-agent lazy model for evaluation: a LazyIMPALA zip (it has V-trace settings) with
+    :meth:`sb3_lazyact.impala.LazyIMPALA.load` (on its saved env id, needs no Ray), anything else with
+    :meth:`sb3_lazyact.LazyPPO.load`.
+
+    :param path: The zip
+    :return: The model, on the CPU
+    """
+    from sb3_lazyact.ppo import LazyPPO
+    from sb3_lazyact.ppo.lazy_ppo import read_model_data
+
+    if "vtrace_rho_bar" in read_model_data(path, device="cpu"):
+        from sb3_lazyact.impala import LazyIMPALA
+
+        return LazyIMPALA.load(path, device="cpu")
+    return LazyPPO.load(path, device="cpu")
+
+
 def run_eval(args: argparse.Namespace) -> str:
     """
     The ``eval`` subcommand: evaluate a LazyPPO (and optionally a plain PPO beside it) on the raw env.
@@ -117,10 +136,9 @@ def run_eval(args: argparse.Namespace) -> str:
     from stable_baselines3 import PPO
 
     from sb3_lazyact.common.evaluation import evaluate_lazy_policy, format_evaluation_table
-    from sb3_lazyact.ppo import LazyPPO
 
     try:
-        model = LazyPPO.load(_existing_zip(args.model, "MODEL"), device="cpu")
+        model = load_lazy_model(_existing_zip(args.model, "MODEL"))
     except (ValueError, FileNotFoundError, *DAMAGED_ZIP_ERRORS) as error:  # not a zip, not a LazyPPO model, damaged
         raise _load_error("MODEL", args.model, error) from error
     baseline = None
@@ -140,7 +158,7 @@ def run_eval(args: argparse.Namespace) -> str:
     options = dict(n_eval_episodes=args.episodes, deterministic=not args.stochastic, quantize=args.quantize)
     rows = []
     try:
-        rows.append(("LazyPPO" + suffix, evaluate_lazy_policy(model, make_raw_env(args.env, args.seed), **options)))
+        rows.append((type(model).__name__ + suffix, evaluate_lazy_policy(model, make_raw_env(args.env, args.seed), **options)))
         if baseline is not None:
             rows.append(("PPO" + suffix, evaluate_lazy_policy(baseline, make_raw_env(args.env, args.seed), **options)))
     except ValueError as error:

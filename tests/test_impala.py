@@ -8,6 +8,7 @@ import pytest
 import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_lazyact import evaluate_lazy_policy
 from sb3_lazyact.common.buffers import semi_mdp_gae, semi_mdp_vtrace
@@ -264,3 +265,31 @@ def test_killed_actor_is_replaced(local_ray):
     assert model.actor_restarts >= 1
     # the learner consumed the budget, rounded up to one batch: at most (8 + 4) trajectories of 5 decisions x 4 steps
     assert 3_000 <= model.num_timesteps < 3_000 + 12 * 5 * 4
+
+
+# ---------------------------------------------------------------------------------------------------- learning (slow)
+# rl-zoo-style per-task PPO-level settings for CartPole-v1 (learning rate); no skip or multiplier knob is set
+CARTPOLE_IMPALA = dict(learning_rate=LinearSchedule(1e-3, 0.0, 1.0))
+CARTPOLE_TIMESTEPS = 250_000
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("max_skip, target", [(9, 0.5), (0, 0.0)])
+def test_lazy_impala_learns_cartpole_with_two_ray_actors(max_skip, target):
+    model = LazyIMPALA(
+        "MlpPolicy",
+        "CartPole-v1",
+        n_actors=2,
+        max_skip=max_skip,
+        target_skip_ratio=target,
+        seed=0,
+        device="cpu",
+        **CARTPOLE_IMPALA,
+    )
+    model.learn(CARTPOLE_TIMESTEPS)
+    result = evaluate_lazy_policy(model, "CartPole-v1", n_eval_episodes=10, count_flops=False)
+    assert result["mean_reward"] >= 450, result
+    if target > 0:
+        assert result["skip_ratio"] >= target - 0.03, result
+    else:
+        assert result["skip_ratio"] == 0.0

@@ -62,16 +62,27 @@ def quantize_acting_policy(model: BaseAlgorithm | ActorCriticPolicy, dtype: th.d
     :param dtype: ``torch.qint8`` (default) or ``torch.float16`` weights
     :return: The quantised copy of the policy
     """
+    return quantize_linear_layers(clone_policy(_actor_critic_policy(model)), dtype)
+
+
+def quantize_linear_layers(policy: ActorCriticPolicy, dtype: th.dtype = th.qint8) -> ActorCriticPolicy:
+    """
+    Quantise a policy's ``nn.Linear`` layers dynamically, in place (see :func:`quantize_acting_policy`, which does it
+    on a copy); the deprecation warnings of ``torch.ao.quantization`` are silenced.
+
+    :param policy: A policy on the CPU, used for acting only from now on
+    :param dtype: ``torch.qint8`` or ``torch.float16`` weights
+    :return: The same policy, quantised
+    """
     if dtype not in QUANTIZED_DTYPES:
         raise ValueError(f"dtype must be one of {QUANTIZED_DTYPES}, got {dtype!r}")
-    quantized = clone_policy(_actor_critic_policy(model))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.filterwarnings("ignore", message=".*quantize_per_tensor.*", category=UserWarning)
         from torch.ao.quantization import quantize_dynamic
 
-        quantize_dynamic(quantized, {nn.Linear}, dtype=dtype, inplace=True)
-    return quantized
+        quantize_dynamic(policy, {nn.Linear}, dtype=dtype, inplace=True)
+    return policy
 
 
 class ObservationPreprocessor(nn.Module):

@@ -2,6 +2,7 @@
 trajectories of decisions. :class:`LazyRolloutWorker` is plain Python (testable without Ray); LazyIMPALA runs it
 as a Ray actor (:func:`make_remote_worker`)."""
 
+import copy
 import time
 from collections.abc import Callable
 from typing import Any
@@ -13,7 +14,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_lazyact.common.deploy import quantize_acting_policy
+from sb3_lazyact.common.deploy import quantize_linear_layers
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 from sb3_lazyact.common.wrappers import LAZYACT_INFO_KEY
 
@@ -73,7 +74,7 @@ class LazyRolloutWorker:
 
     The acting policy is a copy of the learner's, refreshed by :meth:`rollout` when the learner's weights have a
     new version; with ``quantize`` its ``nn.Linear`` layers are dynamically quantised to int8
-    (:func:`sb3_lazyact.quantize_acting_policy`) after each refresh. One torch thread.
+    (:func:`sb3_lazyact.common.deploy.quantize_linear_layers`) after each refresh. One torch thread.
 
     :param env_fn: ``env_fn(seed)`` returns the worker's VecEnv of LazyAct-wrapped envs
     :param policy_class: The learner's policy class
@@ -123,7 +124,9 @@ class LazyRolloutWorker:
         :param version: Its version (the learner's step count when it was published)
         """
         self.policy.load_state_dict(state_dict)
-        self.acting_policy = quantize_acting_policy(self.policy) if self.quantize else self.policy
+        # The worker's float policy only ever acts under no_grad, so a deep copy of it is safe (and cheaper than
+        # rebuilding it from its constructor parameters, as quantize_acting_policy does for a trained policy)
+        self.acting_policy = quantize_linear_layers(copy.deepcopy(self.policy)) if self.quantize else self.policy
         self.acting_policy.set_training_mode(False)
         self.policy_version = version
 

@@ -148,8 +148,14 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
     :param skip_ent_coef: Entropy coefficient of the skip factor
     :param vf_coef: Coefficient of the reward critic's loss
     :param cost_vf_coef: Coefficient of the cost critic's loss
-    :param max_grad_norm: Gradient-norm clip
-    :param normalize_advantage: Standardise the reward advantage of the action factor over each batch
+    :param max_grad_norm: Clip of the gradient norm, over all parameters at once (IMPALA's 40). One step trains the
+        actor and both critics, so a tight clip (PPO's 0.5) lets the value loss set the size of the policy's step:
+        measured on CartPole-v1 (2 seeds, learning rate 1e-3, 200k to 250k steps), 0.5 reached 500 on one seed and
+        collapsed to 145 on the other, 40 reached 500 on both
+    :param normalize_advantage: Standardise the reward advantage of the action factor over each batch (off by
+        default, as in IMPALA: measured on CartPole-v1, the standardised advantage learned and then collapsed, as it
+        keeps the step size constant once the advantages shrink; the skip factor's Lagrangian advantage is scaled by
+        ``lagrangian_scale`` either way)
     :param alpha_lr: Integral gain of the multiplier, per adjustment
     :param alpha_kp: Proportional gain (PID Lagrangian when > 0)
     :param alpha_kd: Derivative gain
@@ -204,8 +210,8 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         skip_ent_coef: float = 0.0,
         vf_coef: float = 0.5,
         cost_vf_coef: float = 0.5,
-        max_grad_norm: float = 0.5,
-        normalize_advantage: bool = True,
+        max_grad_norm: float = 40.0,
+        normalize_advantage: bool = False,
         alpha_lr: float = 2.0,
         alpha_kp: float = 2.0,
         alpha_kd: float = 0.0,

@@ -810,6 +810,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         """
         data = read_model_data(path, device=device, custom_objects=custom_objects)
         custom_objects = {**legacy_settings(data), **(custom_objects or {})}
+        if "vtrace_rho_bar" in data:
+            raise ValueError(f"{path} is a LazyIMPALA model: load it with sb3_lazyact.impala.LazyIMPALA.load({str(path)!r})")
         if "max_skip" not in data or "lagrangian_callback" not in data:
             raise ValueError(
                 f"{path} is not a LazyPPO model (it has no max_skip; its policy is {_policy_name(data)}). To start "
