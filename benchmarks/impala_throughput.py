@@ -15,6 +15,7 @@ default initialisation), so their sampled skip ratio is the target from the firs
 """
 
 import argparse
+import os
 import time
 from typing import Any
 
@@ -49,7 +50,8 @@ def make_minatar_breakout(**kwargs: Any) -> Any:
     import gymnasium as gym
     from minatar.gym import register_envs
 
-    register_envs()
+    if "MinAtar/Breakout-v1" not in gym.registry:
+        register_envs()
     return gym.make("MinAtar/Breakout-v1", max_episode_steps=10_000, **kwargs)
 
 
@@ -122,6 +124,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=SECONDS)
     args = parser.parse_args()
     th.set_num_threads(1)
+    load_before = os.getloadavg()[0]
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     rows = []
     try:
@@ -138,6 +141,7 @@ def main() -> None:
                         )
     finally:
         ray.shutdown()
+    load_after = os.getloadavg()[0]
 
     def find(task: str, n_actors: int, quantize: bool, target: float) -> dict[str, Any]:
         return next(
@@ -149,7 +153,8 @@ def main() -> None:
         f"{ENVS_PER_ACTOR} envs per actor, {UNROLL_LENGTH} decisions per trajectory, K = {MAX_SKIP}, untrained "
         f"policies whose skip head starts at the target, {args.seconds:.0f} s per cell after {WARMUP_SECONDS:.0f} s of "
         "warm-up, all cells in one run. 'vs eps 0' is the ratio of primitive steps per second to the same cell at "
-        "eps 0; 'int8 vs float' the ratio to the same cell with float actors.",
+        "eps 0; 'int8 vs float' the ratio to the same cell with float actors. Load average of the machine (1 min) "
+        f"before the run {load_before:.2f}, after it {load_after:.2f}: other processes share the 2 cores.",
         "",
         "| task | actors | acting copy | eps | sampled skip ratio | primitive steps / s | per actor | decisions / s "
         "| inference share of actor time | vs eps 0 | int8 vs float |",
@@ -166,7 +171,8 @@ def main() -> None:
             f"| {row['primitive_steps_per_s'] / float_row['primitive_steps_per_s']:.2f}x |"
         )
     markdown = "\n".join(lines)
-    write_results("impala_throughput", markdown, {"rows": rows, "seconds": args.seconds})
+    raw = {"rows": rows, "seconds": args.seconds, "load_average": [load_before, load_after]}
+    write_results("impala_throughput", markdown, raw)
 
     figure, axes = plt.subplots(1, len(args.tasks), figsize=(6 * len(args.tasks), 4), squeeze=False)
     for axis, task in zip(axes[0], args.tasks, strict=True):

@@ -208,6 +208,24 @@ def test_learn_leaves_no_ray_process_behind():
     assert leftover == []
 
 
+def test_cli_eval_and_export_take_a_lazy_impala_zip(tmp_path, capsys):
+    from sb3_lazyact import LazyPPO, export_lazy_actor
+    from sb3_lazyact.__main__ import main
+
+    model = _model()
+    model.save(tmp_path / "impala")
+    assert main(["eval", str(tmp_path / "impala.zip"), "--env", "CartPole-v1", "--episodes", "2"]) == 0
+    assert "| LazyIMPALA |" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="is a LazyIMPALA model: load it with"):
+        LazyPPO.load(tmp_path / "impala.zip")
+    path = export_lazy_actor(model, tmp_path / "actor.pt", format="torchscript")
+    actor = th.jit.load(str(path))
+    skip, action = actor(th.zeros((2, 4)))
+    expected = model.predict(np.zeros((2, 4), dtype=np.float32), deterministic=True)[0]
+    np.testing.assert_array_equal(skip.numpy(), expected[:, 0])
+    np.testing.assert_array_equal(action.numpy().reshape(-1), expected[:, 1])
+
+
 # ---------------------------------------------------------------------------------------------------- Ray
 @pytest.fixture(scope="module")
 def local_ray():
