@@ -374,3 +374,24 @@ def make_lagrangian_callback(
         tolerance=tolerance,
         measure=measure,
     )
+
+
+def resolve_lagrangian_callback(
+    lagrangian_callback: LagrangianCallback | None, target_skip_ratio: float, max_skip: int, **settings: Any
+) -> LagrangianCallback:
+    """
+    The multiplier of an algorithm: the user's own callback, checked, or one built by :func:`make_lagrangian_callback`.
+
+    :param lagrangian_callback: The ``lagrangian_callback`` argument of the algorithm, or None
+    :param target_skip_ratio: eps (used when building one)
+    :param max_skip: K, against which the target is checked
+    :param settings: The other arguments of :func:`make_lagrangian_callback`
+    :return: The callback
+    :raises TypeError: for a ``lagrangian_callback`` that is not a :class:`LagrangianCallback`
+    """
+    if lagrangian_callback is None:
+        return make_lagrangian_callback(target_skip_ratio, max_skip, **settings)
+    if not isinstance(lagrangian_callback, LagrangianCallback):
+        raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
+    check_target_skip_ratio(lagrangian_callback.target_skip_ratio, max_skip)
+    return lagrangian_callback

@@ -135,6 +135,40 @@ def _clipped_value(values: th.Tensor, old_values: th.Tensor, clip_range_vf: floa
     return old_values + th.clamp(values - old_values, -clip_range_vf, clip_range_vf)
 
 
+def weighted_loss(
+    policy_loss: th.Tensor,
+    value_loss: th.Tensor,
+    cost_value_loss: th.Tensor,
+    action_entropy: th.Tensor,
+    skip_entropy: th.Tensor,
+    coefficients: LossCoefficients,
+    clip_fractions: list[float],
+) -> LazyLoss:
+    """
+    ``L = L_pi + ent_coef * (-H_a) + skip_ent_coef * (-H_k) + vf_coef * L_V + cost_vf_coef * L_C``, the total of
+    every lazy loss.
+
+    :param policy_loss: L_pi
+    :param value_loss: The reward critic's loss
+    :param cost_value_loss: The cost critic's loss
+    :param action_entropy: Entropy of the action factor, per decision
+    :param skip_entropy: Entropy of the skip factor, per decision
+    :param coefficients: The weights
+    :param clip_fractions: Clip fraction of each policy term (empty where nothing is clipped)
+    :return: The loss and its parts
+    """
+    entropy_loss = -th.mean(action_entropy)
+    skip_entropy_loss = -th.mean(skip_entropy)
+    loss = (
+        policy_loss
+        + coefficients.ent_coef * entropy_loss
+        + coefficients.skip_ent_coef * skip_entropy_loss
+        + coefficients.vf_coef * value_loss
+        + coefficients.cost_vf_coef * cost_value_loss
+    )
+    return LazyLoss(loss, policy_loss, value_loss, cost_value_loss, entropy_loss, skip_entropy_loss, clip_fractions)
+
+
 def lazy_ppo_loss(
     samples: LazySamples,
     old_action_log_prob: th.Tensor,
@@ -191,16 +225,7 @@ def lazy_ppo_loss(
     cost_values_pred = _clipped_value(cost_values, samples.old_cost_values, coefficients.clip_range_vf)
     value_loss = F.mse_loss(samples.returns, values_pred)
     cost_value_loss = F.mse_loss(samples.cost_returns, cost_values_pred)
-    entropy_loss = -th.mean(action_entropy)
-    skip_entropy_loss = -th.mean(skip_entropy)
-    loss = (
-        policy_loss
-        + coefficients.ent_coef * entropy_loss
-        + coefficients.skip_ent_coef * skip_entropy_loss
-        + coefficients.vf_coef * value_loss
-        + coefficients.cost_vf_coef * cost_value_loss
-    )
-    return LazyLoss(loss, policy_loss, value_loss, cost_value_loss, entropy_loss, skip_entropy_loss, clip_fractions)
+    return weighted_loss(policy_loss, value_loss, cost_value_loss, action_entropy, skip_entropy, coefficients, clip_fractions)
 
 
 def lazy_policy_gradient_loss(
@@ -254,16 +279,7 @@ def lazy_policy_gradient_loss(
         policy_loss = -((skip_log_prob + action_log_prob) * lagrangian_advantages).mean()
     value_loss = F.mse_loss(value_targets.detach(), values)
     cost_value_loss = F.mse_loss(cost_value_targets.detach(), cost_values)
-    entropy_loss = -th.mean(action_entropy)
-    skip_entropy_loss = -th.mean(skip_entropy)
-    loss = (
-        policy_loss
-        + coefficients.ent_coef * entropy_loss
-        + coefficients.skip_ent_coef * skip_entropy_loss
-        + coefficients.vf_coef * value_loss
-        + coefficients.cost_vf_coef * cost_value_loss
-    )
-    return LazyLoss(loss, policy_loss, value_loss, cost_value_loss, entropy_loss, skip_entropy_loss, [])
+    return weighted_loss(policy_loss, value_loss, cost_value_loss, action_entropy, skip_entropy, coefficients, [])
 
 
 class LossLog:

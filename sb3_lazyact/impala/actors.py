@@ -20,6 +20,18 @@ from sb3_lazyact.common.wrappers import LAZYACT_INFO_KEY
 
 Observation = np.ndarray | dict[str, np.ndarray]
 
+# The per-decision arrays of a trajectory, each of shape (unroll_length, n_envs, ...)
+TRAJECTORY_FIELDS = (
+    "observations",
+    "actions",
+    "rewards",
+    "episode_starts",
+    "primitive_steps",
+    "inference_costs",
+    "behaviour_log_probs",
+    "deployed_skips",
+)
+
 
 def stack_observations(observations: list[Observation], axis: int = 0) -> Observation:
     """
@@ -154,19 +166,7 @@ class LazyRolloutWorker:
 
                 state_dict = ray.get(state_dict)
             self.set_weights(state_dict, version)
-        fields: dict[str, list[Any]] = {
-            name: []
-            for name in (
-                "observations",
-                "actions",
-                "rewards",
-                "episode_starts",
-                "primitive_steps",
-                "inference_costs",
-                "behaviour_log_probs",
-                "deployed_skips",
-            )
-        }
+        fields: dict[str, list[Any]] = {name: [] for name in TRAJECTORY_FIELDS}
         truncation_index: list[tuple[int, int]] = []
         truncation_observations: list[Observation] = []
         episodes: list[dict[str, float]] = []

@@ -23,7 +23,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_lazyact.common.buffers import semi_mdp_vtrace
 from sb3_lazyact.common.env_util import make_lazy_vec_env
-from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, make_lagrangian_callback
+from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, resolve_lagrangian_callback
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossCoefficients, lazy_policy_gradient_loss
 from sb3_lazyact.common.policies import (
     LazyActorCriticCnnPolicy,
@@ -42,6 +42,7 @@ from sb3_lazyact.common.validation import (
 )
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, composite_action_space
 from sb3_lazyact.impala.actors import (
+    TRAJECTORY_FIELDS,
     LazyRolloutWorker,
     concatenate_observations,
     flatten_leading,
@@ -274,23 +275,19 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
             alpha_update_interval = max(
                 1, round(decisions_per_rollout(SB3_PPO_N_STEPS, target_skip_ratio) / (batch_size * unroll_length))
             )
-        if lagrangian_callback is None:
-            lagrangian_callback = make_lagrangian_callback(
-                target_skip_ratio,
-                self.max_skip,
-                alpha_lr=alpha_lr,
-                update_interval=alpha_update_interval,
-                initial_alpha=initial_alpha,
-                alpha_kp=alpha_kp,
-                alpha_kd=alpha_kd,
-                per_rollout=False,
-                tolerance=skip_ratio_tolerance,
-                measure=alpha_measure,
-            )
-        elif not isinstance(lagrangian_callback, LagrangianCallback):
-            raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
-        else:
-            check_target_skip_ratio(lagrangian_callback.target_skip_ratio, self.max_skip)
+        lagrangian_callback = resolve_lagrangian_callback(
+            lagrangian_callback,
+            target_skip_ratio,
+            self.max_skip,
+            alpha_lr=alpha_lr,
+            update_interval=alpha_update_interval,
+            initial_alpha=initial_alpha,
+            alpha_kp=alpha_kp,
+            alpha_kd=alpha_kd,
+            per_rollout=False,
+            tolerance=skip_ratio_tolerance,
+            measure=alpha_measure,
+        )
         self.lagrangian_callback = lagrangian_callback
         self.env_id = env
         self.env_kwargs = env_kwargs
@@ -581,24 +578,22 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
                 "behaviour_log_probs"
             ]
         trace_options = dict(log_rhos=log_rhos, rho_bar=self.vtrace_rho_bar, c_bar=self.vtrace_c_bar)
-        value_targets, advantages = semi_mdp_vtrace(
-            rewards,
-            values.detach().cpu().numpy().reshape(n_steps, n_trajectories),
-            batch["episode_starts"],
-            discounts,
-            last_values.cpu().numpy().flatten(),
-            batch["last_dones"],
-            **trace_options,  # type: ignore[arg-type]
-        )
         cost_discounts = np.zeros_like(discounts) if self.cost_horizon == "myopic" else discounts
-        cost_value_targets, cost_advantages = semi_mdp_vtrace(
-            costs,
-            cost_values.detach().cpu().numpy().reshape(n_steps, n_trajectories),
-            batch["episode_starts"],
-            cost_discounts,
-            last_cost_values.cpu().numpy().flatten(),
-            batch["last_dones"],
-            **trace_options,  # type: ignore[arg-type]
+        # V-trace for the reward critic and for the cost critic, with the same importance weights
+        (value_targets, advantages), (cost_value_targets, cost_advantages) = (
+            semi_mdp_vtrace(
+                signal,
+                estimates.detach().cpu().numpy().reshape(n_steps, n_trajectories),
+                batch["episode_starts"],
+                critic_discounts,
+                bootstrap.cpu().numpy().flatten(),
+                batch["last_dones"],
+                **trace_options,  # type: ignore[arg-type]
+            )
+            for signal, estimates, critic_discounts, bootstrap in (
+                (rewards, values, discounts, last_values),
+                (costs, cost_values, cost_discounts, last_cost_values),
+            )
         )
 
         def as_tensor(array: np.ndarray) -> th.Tensor:
@@ -653,18 +648,9 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
 
     def _stack_rollouts(self, rollouts: list[dict[str, Any]]) -> dict[str, Any]:
         """Join actor rollouts along the trajectory axis (and offset their truncation indices)."""
-        batch: dict[str, Any] = {}
-        for name in (
-            "rewards",
-            "episode_starts",
-            "primitive_steps",
-            "inference_costs",
-            "behaviour_log_probs",
-            "deployed_skips",
-            "actions",
-        ):
-            batch[name] = np.concatenate([rollout[name] for rollout in rollouts], axis=1)
-        batch["observations"] = concatenate_observations([rollout["observations"] for rollout in rollouts], axis=1)
+        batch: dict[str, Any] = {
+            name: concatenate_observations([rollout[name] for rollout in rollouts], axis=1) for name in TRAJECTORY_FIELDS
+        }
         batch["last_observations"] = concatenate_observations([rollout["last_observations"] for rollout in rollouts], axis=0)
         batch["last_dones"] = np.concatenate([rollout["last_dones"] for rollout in rollouts])
         indices, observations, offset = [], [], 0
