@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import LinearSchedule
@@ -13,6 +14,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from sb3_lazyact import evaluate_lazy_policy
 from sb3_lazyact.common.buffers import semi_mdp_gae, semi_mdp_vtrace
 from sb3_lazyact.impala import LazyIMPALA
+from tests.envs import ImageEnv, TargetEnv
 
 ray = pytest.importorskip("ray")
 
@@ -140,6 +142,40 @@ def test_learner_step_counts_and_multiplier():
     measured = (deployed.sum() - deployed.size) / deployed.sum()
     assert model.lagrangian_callback.n_adjustments == 1
     assert model.lagrangian_callback.last_skip_ratio == pytest.approx(measured)
+
+
+class DictTargetEnv(TargetEnv):
+    """TargetEnv with its observation in a Dict (for MultiInputPolicy)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.observation_space = spaces.Dict({"x": self.observation_space})
+
+    def reset(self, **kwargs):
+        obs, info = super().reset(**kwargs)
+        return {"x": obs}, info
+
+    def step(self, action):
+        obs, *rest = super().step(action)
+        return {"x": obs}, *rest
+
+
+@pytest.mark.parametrize("policy, env", [("CnnPolicy", ImageEnv), ("MultiInputPolicy", DictTargetEnv)])
+def test_image_and_dict_observations(policy, env):
+    model = LazyIMPALA(
+        policy, env, n_actors=1, envs_per_actor=3, unroll_length=8, max_skip=2, target_skip_ratio=0.3, device="cpu"
+    )
+    model._setup_learn(10_000, None, True, "test", False)
+    worker = model.rollout_worker(seed=0)
+    rollouts = [worker.rollout() for _ in range(2)]
+    # episodes of 20 (ImageEnv) or 50 (TargetEnv) steps: the image rollouts end in truncations, transposed like the rest
+    if policy == "CnnPolicy":
+        assert rollouts[0]["observations"].shape == (8, 3, 1, 36, 36)
+        assert any(len(r["truncation_index"]) for r in rollouts)
+    else:
+        assert rollouts[0]["observations"]["x"].shape == (8, 3, 1)
+    model.train(rollouts)
+    assert model._n_gradient_steps == 1 and model.num_decisions == 2 * 3 * 8
 
 
 def test_default_multiplier_cadence_is_derived_from_the_batch():
