@@ -8,9 +8,11 @@ evaluated deterministically on the raw env with :func:`sb3_lazyact.evaluate_lazy
 ``(S - S_random) / (S_PPO - S_random)`` against the PPO of the same seed.
 
     python -m benchmarks.impala_cartpole --seeds 0 1 2
+    python -m benchmarks.impala_cartpole --replot   # the plot again from results/impala_cartpole.json
 """
 
 import argparse
+import json
 import time
 from typing import Any
 
@@ -20,7 +22,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.utils import LinearSchedule
 
 from benchmarks.baselines import random_score
-from benchmarks.common import write_results
+from benchmarks.common import RESULTS_DIR, write_results
 from sb3_lazyact import LazyPPO, evaluate_lazy_policy
 from sb3_lazyact.impala import LazyIMPALA
 
@@ -64,10 +66,34 @@ MODELS = {
 }
 
 
+def plot(rows: list[dict[str, Any]]) -> None:
+    """Normalised score against deployed skip ratio, one point per (model, seed), to ``results/impala_cartpole.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 4))
+    for name in MODELS:
+        group = [r for r in rows if r["model"] == name]
+        axis.scatter([r["skip_ratio"] for r in group], [r["normalised"] for r in group], label=name, alpha=0.8)
+    axis.axhline(1.0, color="grey", linewidth=0.8, linestyle="--")
+    axis.set_xlabel("deployed skip ratio")
+    axis.set_ylabel("normalised score (PPO = 1)")
+    axis.set_title(f"{ENV_ID}, {TIMESTEPS} primitive steps, from scratch")
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(RESULTS_DIR / "impala_cartpole.png", dpi=120)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--replot", action="store_true", help="only redraw the plot from the saved json")
     args = parser.parse_args()
+    if args.replot:
+        plot(json.loads((RESULTS_DIR / "impala_cartpole.json").read_text())["rows"])
+        return
     th.set_num_threads(1)
     rows = []
     for seed in args.seeds:
@@ -121,6 +147,7 @@ def main() -> None:
         )
     markdown = "\n".join(lines)
     write_results("impala_cartpole", markdown, {"rows": rows, "timesteps": TIMESTEPS, "target": TARGET})
+    plot(rows)
     print(markdown)
 
 
