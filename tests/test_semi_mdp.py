@@ -13,7 +13,14 @@ from sb3_lazyact.common.semi_mdp import (
     decisions_per_rollout,
     rollout_batch_size,
 )
-from sb3_lazyact.common.training import lazy_parameter_groups, set_learning_rate, trainable_parameters
+from sb3_lazyact.common.training import (
+    LAZY_PPO_SETTINGS,
+    ON_POLICY_ARGUMENTS,
+    lazy_parameter_groups,
+    on_policy_arguments,
+    set_learning_rate,
+    trainable_parameters,
+)
 from sb3_lazyact.common.validation import check_lazy_settings
 
 
@@ -124,3 +131,31 @@ def test_evaluate_lazy_policy_hands_a_model_with_evaluate_lazy_to_it():
     assert result == {"mean_reward": 1.0, "env": "an env"}
     with pytest.raises(ValueError, match="not supported for SelfEvaluating models"):
         evaluate_lazy_policy(SelfEvaluating(), "an env", quantize=True)
+
+
+def test_constructor_arguments_reach_sb3_and_the_model_by_name():
+    arguments = {name: f"value of {name}" for name in (*ON_POLICY_ARGUMENTS, *LAZY_PPO_SETTINGS)}
+    kwargs = on_policy_arguments({**arguments, "self": None, "max_skip": 2})
+    assert kwargs == {
+        **{name: f"value of {name}" for name in ON_POLICY_ARGUMENTS},
+        "use_sde": False,
+        "sde_sample_freq": -1,
+        "_init_setup_model": False,
+    }
+    with pytest.raises(KeyError, match=r"lack \['seed', 'device'\]"):
+        on_policy_arguments({name: 0 for name in ON_POLICY_ARGUMENTS if name not in ("seed", "device")})
+    # both algorithms keep the settings SB3 does not store, and start their counters at 0
+    from sb3_lazyact import LazyMAPPO, LazyPPO
+    from tests.test_mappo import TargetMatchEnv
+
+    settings = dict(batch_size=6, n_epochs=3, clip_range=0.15, normalize_advantage=False, skip_ent_coef=0.02, cost_vf_coef=0.3)
+    ppo = LazyPPO("MlpPolicy", "CartPole-v1", n_steps=8, max_grad_norm=0.7, verbose=0, seed=3, device="cpu", **settings)
+    mappo = LazyMAPPO("MlpPolicy", TargetMatchEnv, n_envs=1, n_steps=4, max_grad_norm=0.7, seed=3, **settings)
+    for model in (ppo, mappo):
+        kept = {name: getattr(model, name) for name in settings}
+        if callable(kept["clip_range"]):  # LazyPPO's _setup_model makes it a schedule, as SB3's PPO does
+            kept["clip_range"] = kept["clip_range"](1.0)
+        assert kept == settings
+        assert (model.max_grad_norm, model.seed, model.use_sde, model.sde_sample_freq) == (0.7, 3, False, -1)
+        assert model.num_decisions == 0 and model._n_gradient_steps == 0
+    assert ppo.n_steps == 8 and mappo.n_steps == 4

@@ -1,6 +1,7 @@
-"""What every lazy algorithm trains and logs: parameter groups, the multiplier's read-outs, ``lazyact/*``, and the
-SB3 ``learn`` entry point with its callbacks."""
+"""What every lazy algorithm trains and logs: the arguments it hands to SB3's ``OnPolicyAlgorithm`` and keeps,
+parameter groups, the multiplier's read-outs, ``lazyact/*``, and the SB3 ``learn`` entry point with its callbacks."""
 
+from collections.abc import Mapping
 from typing import Any, TypeVar
 
 import numpy as np
@@ -18,6 +19,48 @@ SelfLazyAlgorithm = TypeVar("SelfLazyAlgorithm", bound="LazyAlgorithmMixin")
 
 # The last layers that trainable="heads" fine-tunes (plus log_std for continuous actions)
 HEAD_NAMES = ("skip_net", "action_net", "value_net", "cost_value_net")
+
+# Constructor arguments that a lazy algorithm hands to SB3's OnPolicyAlgorithm.__init__ as they are (by name)
+ON_POLICY_ARGUMENTS = (
+    "learning_rate",
+    "n_steps",
+    "gamma",
+    "gae_lambda",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+    "stats_window_size",
+    "tensorboard_log",
+    "policy_kwargs",
+    "verbose",
+    "seed",
+    "device",
+)
+
+# Constructor arguments that every lazy algorithm keeps as attributes of the same name (SB3's OnPolicyAlgorithm
+# does not store them; PPO stores the first four itself)
+LAZY_PPO_SETTINGS = ("batch_size", "n_epochs", "clip_range", "normalize_advantage", "skip_ent_coef", "cost_vf_coef")
+
+
+def _pick(arguments: Mapping[str, Any], names: tuple[str, ...]) -> dict[str, Any]:
+    missing = [name for name in names if name not in arguments]
+    if missing:
+        raise KeyError(f"the constructor's arguments lack {missing}; pass its locals() (it takes {list(names)})")
+    return {name: arguments[name] for name in names}
+
+
+def on_policy_arguments(arguments: Mapping[str, Any]) -> dict[str, Any]:
+    """
+    The keyword arguments of SB3's ``OnPolicyAlgorithm.__init__`` for a lazy algorithm: those of
+    ``ON_POLICY_ARGUMENTS`` taken by name from the algorithm's constructor, without gSDE (``use_sde=False``,
+    ``sde_sample_freq=-1``: the skip and action distributions have no state-dependent noise) and with
+    ``_init_setup_model=False`` (the algorithm sets its model up itself, once its own attributes exist).
+
+    :param arguments: The constructor's arguments, with the values it checked or defaulted (its ``locals()``)
+    :return: Keyword arguments for ``OnPolicyAlgorithm.__init__`` (besides ``policy`` and ``env``)
+    :raises KeyError: naming the arguments missing from ``arguments``
+    """
+    return {**_pick(arguments, ON_POLICY_ARGUMENTS), "use_sde": False, "sde_sample_freq": -1, "_init_setup_model": False}
 
 
 def trainable_parameters(policy: nn.Module, trainable: str) -> list[nn.Parameter]:
@@ -130,8 +173,24 @@ class LazyAlgorithmMixin:
     vf_coef: float
     cost_vf_coef: float
     normalize_advantage: bool
+    batch_size: int
+    n_epochs: int
+    clip_range: Any
     _num_decisions: int
     _n_gradient_steps: int
+
+    def _init_lazy_settings(self, arguments: Mapping[str, Any]) -> None:
+        """
+        Keep the settings of ``LAZY_PPO_SETTINGS`` (taken by name from the constructor's arguments) as attributes and
+        start the counters of decisions and gradient steps at 0.
+
+        :param arguments: The constructor's arguments, with the values it checked or defaulted (its ``locals()``)
+        :raises KeyError: naming the arguments missing from ``arguments``
+        """
+        for name, value in _pick(arguments, LAZY_PPO_SETTINGS).items():
+            setattr(self, name, value)
+        self._num_decisions = 0
+        self._n_gradient_steps = 0
 
     @property
     def alpha(self) -> float:

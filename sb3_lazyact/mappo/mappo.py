@@ -29,7 +29,7 @@ from sb3_lazyact.common.lagrangian import (
 from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_per_rollout
-from sb3_lazyact.common.training import LazyAlgorithmMixin, set_learning_rate, walk_callbacks
+from sb3_lazyact.common.training import LazyAlgorithmMixin, on_policy_arguments, set_learning_rate, walk_callbacks
 from sb3_lazyact.common.validation import (
     check_finite_step,
     check_int_at_least,
@@ -346,39 +346,13 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
-        super().__init__(
-            policy=policy,  # type: ignore[arg-type]
-            env=None,
-            learning_rate=learning_rate,
-            n_steps=n_steps,
-            gamma=gamma,
-            gae_lambda=gae_lambda,
-            ent_coef=ent_coef,
-            vf_coef=vf_coef,
-            max_grad_norm=max_grad_norm,
-            use_sde=False,
-            sde_sample_freq=-1,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
-            verbose=verbose,
-            seed=seed,
-            device=device,
-            _init_setup_model=False,
-        )
+        super().__init__(policy=policy, env=None, **on_policy_arguments(locals()))  # type: ignore[arg-type]
+        self._init_lazy_settings(locals())
         self.env_fn = env_fn
         self.n_envs = n_envs
         self.num_workers = num_workers
-        self.batch_size = batch_size
-        self.n_epochs = n_epochs
-        self.clip_range = clip_range
-        self.skip_ent_coef = skip_ent_coef
-        self.cost_vf_coef = cost_vf_coef
         self.normalize_value = normalize_value
-        self.normalize_advantage = normalize_advantage
         self.use_agent_id = use_agent_id
-        self._num_decisions = 0
-        self._n_gradient_steps = 0
         self.value_normalizer = RunningMeanStd(shape=())
         self.env = make_env_pool(env_fn, n_envs, num_workers)
         raw_action_space = self.env.action_space

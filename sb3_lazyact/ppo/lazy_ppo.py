@@ -47,7 +47,7 @@ from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import action_mask_size, get_action_masks, is_masking_supported
 from sb3_lazyact.common.policies import LazyActorCriticPolicy, default_skip_initialisation
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_at_target, rollout_batch_size
-from sb3_lazyact.common.training import LazyAlgorithmMixin, walk_callbacks
+from sb3_lazyact.common.training import LazyAlgorithmMixin, on_policy_arguments, walk_callbacks
 from sb3_lazyact.common.validation import (
     check_choice,
     check_finite_step,
@@ -296,12 +296,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             check_int_at_least("batch_size", batch_size, 1, "decisions per mini-batch")
         check_int_at_least("n_steps", n_steps, 1, "decisions per env per rollout")
         self.lagrangian_callback = lagrangian_callback
-        self.skip_ent_coef = skip_ent_coef
         self.factored_policy_loss = factored_policy_loss
         self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
-        self.cost_vf_coef = cost_vf_coef
-        self._n_gradient_steps = 0
-        self._num_decisions = 0
 
         if env is not None and _init_setup_model:
             env = self.make_lazy_env(env, self.max_skip, gamma)
@@ -313,29 +309,11 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]
-            learning_rate=learning_rate,
-            n_steps=n_steps,
-            gamma=gamma,
-            gae_lambda=gae_lambda,
-            ent_coef=ent_coef,
-            vf_coef=vf_coef,
-            max_grad_norm=max_grad_norm,
-            use_sde=False,
-            sde_sample_freq=-1,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            _init_setup_model=False,
             supported_action_spaces=(spaces.MultiDiscrete, spaces.Box),
+            **on_policy_arguments(locals()),
         )
-        self.batch_size = batch_size
-        self.n_epochs = n_epochs
-        self.clip_range = clip_range
+        self._init_lazy_settings(locals())
         self.clip_range_vf = clip_range_vf
-        self.normalize_advantage = normalize_advantage
         self.target_kl = target_kl
         if self.env is not None:
             buffer_size = self.env.num_envs * self.n_steps
