@@ -10,7 +10,7 @@ Two models under the same budget of primitive steps, same PPO settings, one seed
 Choices, measured on this machine (2 cores shared with another developer's runs, torch with one thread):
 
 - The env itself is the bottleneck: pistonball renders its whole screen and each of the 20 pistons copies a
-  457 x 120 crop of it every step, about 250 agent-steps per second with the preprocessing and random actions, for
+  457 x 120 crop of it every step: 200 to 250 agent-steps per second with the preprocessing and random actions, for
   any number of pistons (the time per step scales with the pistons). So the 20 pistons are kept and the budget is
   small: TIMESTEPS primitive steps (TIMESTEPS x 20 agent-steps, MAX_CYCLES-step episodes) per model.
 - SIZE = 36 is the smallest input SB3's NatureCNN (the CnnPolicy's extractor) accepts; 32 x 32 does not fit its
@@ -61,7 +61,8 @@ TIMESTEPS = 8_000  # primitive steps per model (x N_PISTONS agent-steps)
 CURVE_EVERY = 500  # primitive steps between curve points
 TARGET = 0.4
 SEED = 0
-EVAL_EPISODES = 8  # deterministic evaluation episodes per model, and random-policy episodes
+EVAL_EPISODES = 8  # deterministic evaluation episodes per model
+RANDOM_EPISODES = 20  # episodes of the random policy (its return varies widely: the ball's drop is random)
 TRAIN_KWARGS: dict[str, Any] = dict(
     n_envs=2,
     n_steps=64,  # the MAPPO's rollout, primitive steps (= decisions) per agent of each env copy
@@ -305,8 +306,8 @@ def summary_table(rows: list[dict[str, Any]], random: dict[str, float], args: ar
         f"({agent_steps} agent-steps) per model, seed {args.seed}, PPO settings {TRAIN_KWARGS} for both (the lazy "
         "model's n_steps converted to decisions at its target); LazyMAPPO's skip and multiplier settings at their "
         f"defaults. Evaluation: {args.eval_episodes} deterministic episodes with per-agent action queues "
-        f"(evaluate_lazy_mappo), return summed over agents; random policy: {args.eval_episodes} episodes of uniform "
-        "actions on the same wrapped env. One torch thread, 2-core machine shared with another developer's runs: "
+        f"(evaluate_lazy_mappo), return summed over agents; random policy: {args.random_episodes} episodes of "
+        "uniform actions on the same wrapped env. One torch thread, 2-core machine shared with another developer's runs: "
         "speeds are for this machine at the time of the run.",
         "",
         "| model | target | det. return | det. skip ratio | det. inferences / agent-step | det. agent-steps / s "
@@ -328,11 +329,12 @@ def summary_table(rows: list[dict[str, Any]], random: dict[str, float], args: ar
     lines += ["", "Verdict (written by the script from the numbers above):", ""]
     for row in rows:
         above = row["det_return"] > random["mean_return"]
-        best = max(point["train_return"] for point in row["curve"])
+        curve = [point["train_return"] for point in row["curve"]]
         lines.append(
             f"- {row['model']}: deterministic return {row['det_return']:.2f} is "
             f"{'above' if above else 'NOT above'} the random policy's {random['mean_return']:.2f}; its training "
-            f"return curve peaks at {best:.2f}."
+            f"return went from {curve[0]:.2f} (first chunk) to {curve[-1]:.2f} (last chunk), peak {max(curve):.2f}, "
+            f"{'above' if curve[-1] > random['mean_return'] else 'NOT above'} the random policy's at the end."
         )
     met = lazy["det_skip_ratio"] >= TARGET
     lines.append(
@@ -359,12 +361,13 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=SIZE, help="side of the agents' observations, pixels")
     parser.add_argument("--seed", type=int, default=SEED)
     parser.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES)
+    parser.add_argument("--random-episodes", type=int, default=RANDOM_EPISODES)
     parser.add_argument("--name", default="pistonball", help="base name of the result files")
     args = parser.parse_args()
     th.set_num_threads(1)
     run_start = time.perf_counter()
     env_fn = PistonballFactory(args.pistons, args.max_cycles, args.size)
-    random = random_policy(env_fn, args.eval_episodes, seed=1000 + args.seed)
+    random = random_policy(env_fn, args.random_episodes, seed=1000 + args.seed)
     print(f"random policy: {random}", flush=True)
 
     rows, curves = [], {}
@@ -413,6 +416,7 @@ def main() -> None:
             curve_every=args.curve_every,
             seed=args.seed,
             eval_episodes=args.eval_episodes,
+            random_episodes=args.random_episodes,
             target=TARGET,
             train_kwargs=TRAIN_KWARGS,
             torch_threads=1,

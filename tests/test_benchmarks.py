@@ -108,3 +108,36 @@ def test_frontier_verdict_compares_at_the_fixed_repeats_skip_ratios():
     # a repeat outside LazyPPO's range of skip ratios is not compared
     outside = summarise("T", lazy + [frontier_cell("repeat", 7, s, 10.0, 6 / 7) for s in (0, 1)], scores)
     assert outside["at_or_above"] is None
+
+
+def test_pistonball_benchmark_trains_both_models_and_counts_agent_steps():
+    pytest.importorskip("pymunk", reason="pistonball needs pettingzoo[butterfly]")
+    import numpy as np
+
+    from benchmarks import pistonball
+
+    env_fn = pistonball.PistonballFactory(n_pistons=3, max_cycles=8, size=36, frame_stack=2)
+    env = env_fn()
+    observations, _ = env.reset(seed=0)
+    assert observations["piston_0"].shape == (36, 36, 2)
+    state = env.state()
+    assert state.shape == (*pistonball.STATE_SHAPE, 1) and state.dtype == np.uint8 and state.max() > 0
+    with pytest.raises(ValueError, match=r"size=32 .*36"):
+        pistonball.PistonballFactory(size=32)
+    tiny = dict(n_envs=1, n_steps=8, batch_size=12, n_epochs=1)
+    mappo, mappo_curve, _ = pistonball.train_mappo(env_fn, 16, 8, seed=0, **tiny)
+    # every MAPPO decision is one agent-step: two rollouts of 8 steps x 3 pistons, one inference each
+    assert [point["agent_steps"] for point in mappo_curve] == [24, 48]
+    assert all(point["inferences_per_agent_step"] == 1.0 and point["skip_ratio"] == 0.0 for point in mappo_curve)
+    assert mappo.num_decisions == 48 and mappo_curve[-1]["agent_steps_per_second"] > 0
+    lazy, lazy_curve, _ = pistonball.train_lazy_mappo(env_fn, 16, 8, seed=0, **tiny)
+    # n_steps converted to decisions at eps 0.4 (round(8 * 0.6) = 5); the skip head starts at the target
+    assert lazy.n_steps == 5 and lazy.target_skip_ratio == 0.4
+    point = lazy_curve[-1]
+    assert 0.0 < point["skip_ratio"] < 1.0 and point["inferences_per_agent_step"] == pytest.approx(1.0 - point["skip_ratio"])
+    evaluation = pistonball.evaluate(lazy, env_fn, n_episodes=1, seed=0)
+    assert 0.0 < evaluation["det_inferences_per_agent_step"] <= 1.0
+    random = pistonball.random_policy(env_fn, n_episodes=2, seed=0)
+    assert random["agent_steps_per_second"] > 0 and np.isfinite(random["mean_return"])
+    for model in (mappo, lazy):
+        model.env.close()
