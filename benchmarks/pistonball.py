@@ -28,8 +28,11 @@ in one PNG; each trained model is then evaluated deterministically with per-agen
 (``evaluate_lazy_mappo``), and a uniform random policy is run on the same wrapped env for the return to beat.
 
     python -m benchmarks.pistonball
+    python -m benchmarks.pistonball --pistons 10 --timesteps 14000 --curve-every 1000 --name pistonball_10pistons
 
-Writes ``benchmarks/results/pistonball.md``, ``.json`` and ``pistonball_curves.png``.
+Writes ``benchmarks/results/<name>.md``, ``.json`` and ``<name>_curves.png`` (name ``pistonball`` by default). The
+second command is the same benchmark on 10 pistons: half the screen, so about twice the primitive steps and episodes
+in the same time, the shared reward split among half the agents.
 """
 
 import argparse
@@ -138,6 +141,22 @@ class RolloutCounter(BaseCallback):
         self.agent_steps += int(np.sum(steps))
 
 
+def standard_error(values: list[float]) -> float:
+    """:return: The standard error of the mean of ``values`` (nan for fewer than 2)"""
+    return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
+
+
+def compare(value: float, sem: float, other: float, other_sem: float) -> str:
+    """
+    :return: ``"above"`` / ``"below"`` where ``value - other`` exceeds twice the standard error of the difference,
+        else ``"within noise of"``
+    """
+    margin = 2.0 * float(np.sqrt(sem**2 + other_sem**2))
+    if not np.isfinite(margin) or abs(value - other) <= margin:
+        return "within noise of"
+    return "above" if value > other else "below"
+
+
 def train_with_curve(model: LazyMAPPO, timesteps: int, curve_every: int) -> list[dict[str, float]]:
     """
     ``learn`` in chunks of ``curve_every`` primitive steps (whole rollouts, so the run is the one of a single call),
@@ -148,7 +167,7 @@ def train_with_curve(model: LazyMAPPO, timesteps: int, curve_every: int) -> list
     :param curve_every: Primitive steps per chunk
     :return: Per chunk: ``timesteps`` (primitive steps so far), ``agent_steps`` (primitive agent-steps of the finished
         decisions so far), ``train_return`` (mean return, summed over agents, of the training episodes that ended in
-        the chunk),
+        the chunk), ``train_return_sem`` (its standard error), ``train_episodes``,
         ``skip_ratio``, ``inferences_per_agent_step`` and ``agent_steps_per_second`` (all three over the chunk) and
         ``alpha``
     """
@@ -167,6 +186,8 @@ def train_with_curve(model: LazyMAPPO, timesteps: int, curve_every: int) -> list
                 timesteps=model.num_timesteps,
                 agent_steps=counter.agent_steps,
                 train_return=float(np.mean(returns)) if returns else float("nan"),
+                train_return_sem=standard_error(returns),
+                train_episodes=len(returns),
                 skip_ratio=1.0 - chunk_decisions / chunk_agent_steps,
                 inferences_per_agent_step=chunk_decisions / chunk_agent_steps,
                 agent_steps_per_second=chunk_agent_steps / seconds,
@@ -226,7 +247,7 @@ def random_policy(env_fn: PistonballFactory, n_episodes: int, seed: int) -> dict
     :param env_fn: The env factory
     :param n_episodes: Episodes, resets seeded ``seed``, ``seed + 1``, ...
     :param seed: Seed of the first reset and of the action spaces
-    :return: ``mean_return`` and ``std_return`` (summed over agents) and ``agent_steps_per_second``
+    :return: ``mean_return``, ``std_return`` and ``sem_return`` (summed over agents) and ``agent_steps_per_second``
     """
     env = env_fn()
     returns, agent_steps, start = [], 0, time.perf_counter()
@@ -244,7 +265,10 @@ def random_policy(env_fn: PistonballFactory, n_episodes: int, seed: int) -> dict
     seconds = time.perf_counter() - start
     env.close()
     return dict(
-        mean_return=float(np.mean(returns)), std_return=float(np.std(returns)), agent_steps_per_second=agent_steps / seconds
+        mean_return=float(np.mean(returns)),
+        std_return=float(np.std(returns)),
+        sem_return=standard_error(returns),
+        agent_steps_per_second=agent_steps / seconds,
     )
 
 
@@ -256,6 +280,7 @@ def evaluate(model: LazyMAPPO, env_fn: PistonballFactory, n_episodes: int, seed:
     return dict(
         det_return=result["mean_reward"],
         det_return_std=result["std_reward"],
+        det_return_sem=standard_error(result["episode_rewards"]),
         det_skip_ratio=result["skip_ratio"],
         det_inferences_per_agent_step=result["inferences"] / result["agent_steps"],
         det_agent_steps_per_second=result["agent_steps"] / seconds,
@@ -326,23 +351,31 @@ def summary_table(rows: list[dict[str, Any]], random: dict[str, float], args: ar
         f"{random['agent_steps_per_second']:.0f} (env alone) | - | - | - | - |"
     )
     mappo, lazy = rows
-    lines += ["", "Verdict (written by the script from the numbers above):", ""]
+    lines += [
+        "",
+        "Verdict (written by the script from the numbers above; 'above' / 'below' where a difference exceeds twice its "
+        "standard error, else 'within noise of'):",
+        "",
+    ]
+    chance = (random["mean_return"], random["sem_return"])
     for row in rows:
-        above = row["det_return"] > random["mean_return"]
-        curve = [point["train_return"] for point in row["curve"]]
+        last = row["curve"][-1]
         lines.append(
-            f"- {row['model']}: deterministic return {row['det_return']:.2f} is "
-            f"{'above' if above else 'NOT above'} the random policy's {random['mean_return']:.2f}; its training "
-            f"return went from {curve[0]:.2f} (first chunk) to {curve[-1]:.2f} (last chunk), peak {max(curve):.2f}, "
-            f"{'above' if curve[-1] > random['mean_return'] else 'NOT above'} the random policy's at the end."
+            f"- {row['model']}: deterministic return {row['det_return']:.2f} (standard error {row['det_return_sem']:.2f}) "
+            f"is {compare(row['det_return'], row['det_return_sem'], *chance)} the random policy's "
+            f"{random['mean_return']:.2f} ({random['sem_return']:.2f}); the training return of the last chunk, "
+            f"{last['train_return']:.2f} ({last['train_return_sem']:.2f}, {last['train_episodes']} episodes), is "
+            f"{compare(last['train_return'], last['train_return_sem'], *chance)} it (first chunk "
+            f"{row['curve'][0]['train_return']:.2f}, peak {max(point['train_return'] for point in row['curve']):.2f})."
         )
     met = lazy["det_skip_ratio"] >= TARGET
+    relation = compare(lazy["det_return"], lazy["det_return_sem"], mappo["det_return"], mappo["det_return_sem"])
     lines.append(
         f"- LazyMAPPO's deterministic skip ratio {lazy['det_skip_ratio']:.3f} "
         f"{'meets' if met else 'MISSES'} the target {TARGET}; it runs "
         f"{1.0 - lazy['det_inferences_per_agent_step'] / mappo['det_inferences_per_agent_step']:.1%} fewer actor "
-        f"inferences per agent-step than MAPPO, and its return is {lazy['det_return'] - mappo['det_return']:+.2f} "
-        f"against MAPPO's ({'at least as good' if lazy['det_return'] >= mappo['det_return'] else 'WORSE'})."
+        f"inferences per agent-step than MAPPO, and its deterministic return ({lazy['det_return']:+.2f} against "
+        f"{mappo['det_return']:+.2f}) is {relation} MAPPO's."
     )
     lines.append(
         f"- Training speed: LazyMAPPO {lazy['train_agent_steps_mean_per_second']:.0f} agent-steps / s over the whole run, "
