@@ -6,7 +6,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback, ProgressBarCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import safe_mean
@@ -137,6 +137,34 @@ def record_lazyact(
     logger.record("lazyact/decisions", decisions)
     logger.record("lazyact/gradient_steps", gradient_steps)
     logger.record("lazyact/cost_value_loss", safe_mean(cost_value_losses))
+
+
+class PrimitiveStepProgressBar(ProgressBarCallback):
+    """SB3's progress bar, advanced by the primitive steps each decision executed."""
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        self._last_num_timesteps = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        self.pbar.update(self.model.num_timesteps - self._last_num_timesteps)
+        self._last_num_timesteps = self.model.num_timesteps
+        return True
+
+
+def callbacks_as_list(callback: MaybeCallback) -> list[BaseCallback]:
+    """
+    :param callback: What SB3's ``learn`` takes: None, a callback, a list of them, or a function
+        ``(locals, globals) -> bool`` (wrapped in ``ConvertCallback``)
+    :return: The callbacks, as a list
+    """
+    if isinstance(callback, list):
+        return list(callback)
+    if isinstance(callback, BaseCallback):
+        return [callback]
+    if callback is not None:
+        return [ConvertCallback(callback)]
+    return []
 
 
 def walk_callbacks(callbacks: list[BaseCallback]) -> list[BaseCallback]:

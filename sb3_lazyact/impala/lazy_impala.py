@@ -15,7 +15,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule, obs_as_tensor, safe_mean
@@ -32,7 +32,12 @@ from sb3_lazyact.common.policies import (
     default_skip_initialisation,
 )
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_per_rollout
-from sb3_lazyact.common.training import LazyAlgorithmMixin, walk_callbacks
+from sb3_lazyact.common.training import (
+    LazyAlgorithmMixin,
+    PrimitiveStepProgressBar,
+    callbacks_as_list,
+    walk_callbacks,
+)
 from sb3_lazyact.common.validation import (
     check_choice,
     check_int_at_least,
@@ -457,15 +462,7 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
 
     # ------------------------------------------------------------------ learning
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        from sb3_lazyact.ppo.lazy_ppo import PrimitiveStepProgressBar
-
-        callbacks: list[BaseCallback] = []
-        if isinstance(callback, list):
-            callbacks.extend(callback)
-        elif isinstance(callback, BaseCallback):
-            callbacks.append(callback)
-        elif callback is not None:
-            callbacks.append(ConvertCallback(callback))
+        callbacks = callbacks_as_list(callback)
         for item in walk_callbacks(callbacks):
             if isinstance(item, LagrangianCallback):
                 raise ValueError(

@@ -22,9 +22,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import (
     BaseCallback,
     CallbackList,
-    ConvertCallback,
     EvalCallback,
-    ProgressBarCallback,
 )
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
@@ -42,12 +40,18 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack,
 
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
 from sb3_lazyact.common.distributions import split_composite_space
-from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, make_lagrangian_callback
+from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, resolve_lagrangian_callback
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import action_mask_size, get_action_masks, is_masking_supported
 from sb3_lazyact.common.policies import LazyActorCriticPolicy, default_skip_initialisation
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_at_target, rollout_batch_size
-from sb3_lazyact.common.training import LazyAlgorithmMixin, on_policy_arguments, walk_callbacks
+from sb3_lazyact.common.training import (
+    LazyAlgorithmMixin,
+    PrimitiveStepProgressBar,
+    callbacks_as_list,
+    on_policy_arguments,
+    walk_callbacks,
+)
 from sb3_lazyact.common.validation import (
     check_choice,
     check_finite_step,
@@ -95,19 +99,6 @@ _PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
     MaskableMultiInputActorCriticPolicy: "MultiInputPolicy",
 }
 _MASKABLE_POLICIES = (MaskableActorCriticPolicy, MaskableActorCriticCnnPolicy, MaskableMultiInputActorCriticPolicy)
-
-
-class PrimitiveStepProgressBar(ProgressBarCallback):
-    """SB3's progress bar, advanced by the primitive steps each decision executed."""
-
-    def _on_training_start(self) -> None:
-        super()._on_training_start()
-        self._last_num_timesteps = self.model.num_timesteps
-
-    def _on_step(self) -> bool:
-        self.pbar.update(self.model.num_timesteps - self._last_num_timesteps)
-        self._last_num_timesteps = self.model.num_timesteps
-        return True
 
 
 def _unwrapped_description(env: VecEnv) -> str:
@@ -266,23 +257,19 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             max_grad_norm=max_grad_norm,
             target_kl=target_kl,
         )
-        if lagrangian_callback is None:
-            lagrangian_callback = make_lagrangian_callback(
-                target_skip_ratio,
-                self.max_skip,
-                alpha_lr=alpha_lr,
-                update_interval=alpha_update_interval,
-                initial_alpha=initial_alpha,
-                alpha_kp=alpha_kp,
-                alpha_kd=alpha_kd,
-                per_rollout=alpha_per_rollout,
-                tolerance=skip_ratio_tolerance,
-                measure=alpha_measure,
-            )
-        elif not isinstance(lagrangian_callback, LagrangianCallback):
-            raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
-        else:
-            check_target_skip_ratio(lagrangian_callback.target_skip_ratio, self.max_skip)
+        lagrangian_callback = resolve_lagrangian_callback(
+            lagrangian_callback,
+            target_skip_ratio,
+            self.max_skip,
+            alpha_lr=alpha_lr,
+            update_interval=alpha_update_interval,
+            initial_alpha=initial_alpha,
+            alpha_kp=alpha_kp,
+            alpha_kd=alpha_kd,
+            per_rollout=alpha_per_rollout,
+            tolerance=skip_ratio_tolerance,
+            measure=alpha_measure,
+        )
         default_n_steps, default_batch_size = decisions_at_target(
             SB3_PPO_N_STEPS, SB3_PPO_BATCH_SIZE, lagrangian_callback.target_skip_ratio
         )
@@ -666,13 +653,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self._record_lazyact(self.rollout_buffer.primitive_steps.flatten(), losses.cost_value_losses)
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        user_callbacks: list[BaseCallback] = []
-        if isinstance(callback, list):
-            user_callbacks.extend(callback)
-        elif isinstance(callback, BaseCallback):
-            user_callbacks.append(callback)
-        elif callback is not None:
-            user_callbacks.append(ConvertCallback(callback))
+        user_callbacks = callbacks_as_list(callback)
         callbacks: list[BaseCallback] = [self.lagrangian_callback]
         callbacks.extend(self._prepare_user_callbacks(user_callbacks))
         if progress_bar:
