@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_lazyact.common.buffers import semi_mdp_vtrace
 from sb3_lazyact.common.env_util import make_lazy_vec_env
 from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, resolve_lagrangian_callback
-from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossCoefficients, lazy_policy_gradient_loss
+from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, lazy_policy_gradient_loss
 from sb3_lazyact.common.policies import (
     LazyActorCriticCnnPolicy,
     LazyActorCriticPolicy,
@@ -392,8 +392,12 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
     def _new_actor(self, index: int) -> Any:
         seed = None if self.seed is None else self.seed + 1000 * (index + 1) + 7919 * self.actor_restarts
         worker_class = make_remote_worker(num_cpus=1 if self.address is not None else 0)
-        return worker_class.remote(
-            self._env_factory(self.envs_per_actor),
+        return worker_class.remote(*self._worker_arguments(self.envs_per_actor, seed))
+
+    def _worker_arguments(self, n_envs: int, seed: int | None) -> tuple[Any, ...]:
+        """The arguments of :class:`LazyRolloutWorker` (in-process or as a Ray actor) for this model."""
+        return (
+            self._env_factory(n_envs),
             self.policy_class,
             self.observation_space,
             self.action_space,
@@ -596,16 +600,8 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         def as_tensor(array: np.ndarray) -> th.Tensor:
             return th.as_tensor(array.reshape(-1), device=self.device)
 
-        coefficients = LossCoefficients(
-            0.0,
-            ent_coef=self.ent_coef,
-            skip_ent_coef=self.skip_ent_coef,
-            vf_coef=self.vf_coef,
-            cost_vf_coef=self.cost_vf_coef,
-            normalize_advantage=self.normalize_advantage,
-            factored=self.factored_policy_loss,
-            lagrangian_scale=self.lagrangian_scale,
-        )
+        # no ratio is clipped (V-trace truncates the importance weights), so the clip range is unused
+        coefficients = self._loss_coefficients(0.0, factored=self.factored_policy_loss, lagrangian_scale=self.lagrangian_scale)
         loss = lazy_policy_gradient_loss(
             skip_log_prob,
             action_log_prob,
@@ -795,15 +791,6 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         :param seed: Seed of its envs
         :return: The worker
         """
-        worker = LazyRolloutWorker(
-            self._env_factory(self.envs_per_actor if n_envs is None else n_envs),
-            self.policy_class,  # type: ignore[arg-type]
-            self.observation_space,
-            self.action_space,
-            self.policy_kwargs,
-            self.unroll_length,
-            self.quantize_actors,
-            seed,
-        )
+        worker = LazyRolloutWorker(*self._worker_arguments(self.envs_per_actor if n_envs is None else n_envs, seed))
         worker.set_weights({name: tensor.detach().cpu() for name, tensor in self.policy.state_dict().items()}, self._n_updates)
         return worker
