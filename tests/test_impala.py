@@ -144,6 +144,24 @@ def test_learner_step_counts_and_multiplier():
     assert model.lagrangian_callback.last_skip_ratio == pytest.approx(measured)
 
 
+def test_clipped_surrogate_reuses_the_batch_against_the_behaviour_policy():
+    model = _model(quantize_actors=False, alpha_update_interval=1, n_epochs=3, clip_range=0.1, learning_rate=0.02)
+    model._setup_learn(10_000, None, True, "test", False)
+    worker = model.rollout_worker(seed=3)
+    rollouts = [worker.rollout() for _ in range(8)]
+    model.train(rollouts)
+    # One learner step of three gradient steps, one adjustment of the multiplier per learner step
+    assert (model._n_updates, model._n_gradient_steps) == (1, 3)
+    assert model.lagrangian_callback.n_adjustments == 1
+    # The first pass is on-policy (ratio 1, nothing clipped); the later ones moved pi away from mu, which the
+    # clip reports: a loss that ignored the behaviour log-probs (or recomputed them each pass) would report 0
+    clip_fraction = model.logger.name_to_value["train/clip_fraction"]
+    assert 0.0 < clip_fraction <= 1.0
+    # The trajectories carry the behaviour log-probs of each factor
+    assert rollouts[0]["behaviour_skip_log_probs"].shape == rollouts[0]["behaviour_action_log_probs"].shape == (5, 4)
+    assert np.all(rollouts[0]["behaviour_skip_log_probs"] <= 0.0)
+
+
 class DictTargetEnv(TargetEnv):
     """TargetEnv with its observation in a Dict (for MultiInputPolicy)."""
 
@@ -191,6 +209,8 @@ def test_default_multiplier_cadence_is_derived_from_the_batch():
         (dict(n_actors=0), "n_actors must be"),
         (dict(unroll_length=0), "unroll_length must be"),
         (dict(vtrace_rho_bar=-1.0), "vtrace_rho_bar must be"),
+        (dict(n_epochs=0), "n_epochs must be"),
+        (dict(clip_range=0.0), "clip_range must be"),
         (dict(target_skip_ratio=0.9, max_skip=3), "target_skip_ratio must be"),
     ],
 )
@@ -322,8 +342,11 @@ def test_killed_actor_is_replaced(local_ray):
 
 
 # ---------------------------------------------------------------------------------------------------- learning (slow)
-# rl-zoo-style per-task PPO-level settings for CartPole-v1 (learning rate); no skip or multiplier knob is set
-CARTPOLE_IMPALA = dict(learning_rate=LinearSchedule(1e-3, 0.0, 1.0))
+# rl-zoo-style per-task PPO-level settings for CartPole-v1 (learning rate, epochs, clipping, advantage
+# normalisation: the clipped surrogate on V-trace advantages, 4 passes per batch); no skip or multiplier knob is set.
+# IMPALA's single unclipped step per batch (n_epochs=1, clip_range=None) oscillated between 100 and 490 on CartPole
+# and ended under 450 on most seeds (exploration, see the README's "Scaling out")
+CARTPOLE_IMPALA = dict(learning_rate=LinearSchedule(5e-4, 0.0, 1.0), n_epochs=4, clip_range=0.2, normalize_advantage=True)
 CARTPOLE_TIMESTEPS = 250_000
 
 

@@ -28,7 +28,8 @@ TRAJECTORY_FIELDS = (
     "episode_starts",
     "primitive_steps",
     "inference_costs",
-    "behaviour_log_probs",
+    "behaviour_skip_log_probs",
+    "behaviour_action_log_probs",
     "deployed_skips",
 )
 
@@ -153,7 +154,8 @@ class LazyRolloutWorker:
         :param version: The weights' version
         :return: The trajectories, arrays of shape ``(unroll_length, n_envs, ...)``: ``observations``, ``actions``,
             ``rewards`` (discounted inside each decision), ``episode_starts``, ``primitive_steps``,
-            ``inference_costs`` (``info["lazyact"]["cost"]``), ``behaviour_log_probs`` (``log mu(k, a | s)``),
+            ``inference_costs`` (``info["lazyact"]["cost"]``), ``behaviour_skip_log_probs`` (``log mu_k(k | s)``),
+            ``behaviour_action_log_probs`` (``log mu_a(a | s, k)``),
             ``deployed_skips``; the ``last_observations`` and ``last_dones`` after them; the decisions a truncation
             ended (``truncation_index``, shape (M, 2), and their ``truncation_observations``); the ``episodes``
             that ended (Monitor's ``{"r", "l", "t"}``); and ``policy_version``, ``env_seconds``,
@@ -192,7 +194,8 @@ class LazyRolloutWorker:
             fields["episode_starts"].append(self.last_episode_starts.astype(np.float32))
             fields["primitive_steps"].append(np.array([info[LAZYACT_INFO_KEY]["steps"] for info in infos], dtype=np.int64))
             fields["inference_costs"].append(np.array([info[LAZYACT_INFO_KEY]["cost"] for info in infos], dtype=np.float32))
-            fields["behaviour_log_probs"].append((skip_log_probs + action_log_probs).numpy().astype(np.float32))
+            fields["behaviour_skip_log_probs"].append(skip_log_probs.numpy().astype(np.float32))
+            fields["behaviour_action_log_probs"].append(action_log_probs.numpy().astype(np.float32))
             fields["deployed_skips"].append(deployed_skips.numpy().astype(np.int64))
             for env_index, info in enumerate(infos):
                 if "episode" in info:

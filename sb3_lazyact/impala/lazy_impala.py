@@ -7,7 +7,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_lazyact.common.buffers import semi_mdp_vtrace
 from sb3_lazyact.common.env_util import make_lazy_vec_env
 from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, resolve_lagrangian_callback
-from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, lazy_policy_gradient_loss
+from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_policy_gradient_loss, lazy_ppo_loss
 from sb3_lazyact.common.policies import (
     LazyActorCriticCnnPolicy,
     LazyActorCriticPolicy,
@@ -55,6 +55,23 @@ from sb3_lazyact.impala.actors import (
 )
 
 SelfLazyIMPALA = TypeVar("SelfLazyIMPALA", bound="LazyIMPALA")
+
+
+class VTraceSamples(NamedTuple):
+    """
+    One learner batch as :func:`sb3_lazyact.common.losses.lazy_ppo_loss` reads it: the V-trace advantages and targets
+    of both critics, the critics' estimates before the first gradient step and the behaviour policy's
+    ``log mu_k(k | s)`` (flattened over decisions and trajectories).
+    """
+
+    old_values: th.Tensor
+    old_cost_values: th.Tensor
+    old_skip_log_prob: th.Tensor
+    advantages: th.Tensor
+    returns: th.Tensor
+    cost_advantages: th.Tensor
+    cost_returns: th.Tensor
+
 
 # SB3 PPO's rollout (primitive steps): the default multiplier adjusts alpha once per this many primitive steps'
 # worth of decisions consumed, the cadence at which LazyPPO's per-rollout PI controller acts with SB3's defaults
@@ -145,6 +162,12 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
     :param address: Ray address (None: a local instance; ``"auto"``, ``"ray://..."``: a cluster)
     :param weight_sync_interval: Learner steps between two publications of the weights to the actors (each actor
         pulls the newest before its next trajectory)
+    :param n_epochs: Gradient steps on each batch (IMPALA's 1). More than one reuses the batch, which is only sound
+        with ``clip_range``
+    :param clip_range: None: IMPALA's policy gradient on V-trace advantages (the importance weights truncated at
+        ``vtrace_rho_bar``). A float: PPO's clipped surrogate of the ratio pi / mu between the learner's policy and
+        the actor's behaviour policy, per factor as in LazyPPO, on the same V-trace advantages (APPO, as RLlib
+        calls it); with ``n_epochs > 1`` it keeps the reused batch's steps close to the behaviour policy
     :param learning_rate: Adam's learning rate (default 3e-4 annealed linearly to 0, the LazyAct authors' schedule)
     :param gamma: Discount factor
     :param vtrace_rho_bar: Truncation of the importance weights in V-trace's temporal differences and in the
@@ -208,6 +231,8 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         quantize_actors: bool = True,
         address: str | None = None,
         weight_sync_interval: int = 1,
+        n_epochs: int = 1,
+        clip_range: float | None = None,
         learning_rate: float | Schedule = DEFAULT_LEARNING_RATE,
         gamma: float = 0.99,
         vtrace_rho_bar: float = 1.0,
@@ -267,12 +292,15 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
             ("vtrace_c_bar", vtrace_c_bar),
         ):
             check_positive_float(name, value)
+        if clip_range is not None:
+            check_positive_float("clip_range", clip_range)
         for name, value, meaning in (
             ("n_actors", n_actors, "Ray actors"),
             ("envs_per_actor", envs_per_actor, "envs per actor"),
             ("unroll_length", unroll_length, "decisions per trajectory"),
             ("batch_size", batch_size, "trajectories per learner step"),
             ("weight_sync_interval", weight_sync_interval, "learner steps between weight publications"),
+            ("n_epochs", n_epochs, "gradient steps per batch"),
         ):
             check_int_at_least(name, value, 1, meaning)
         target_skip_ratio = check_target_skip_ratio(target_skip_ratio, self.max_skip)
@@ -304,6 +332,8 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         self.quantize_actors = bool(quantize_actors)
         self.address = address
         self.weight_sync_interval = weight_sync_interval
+        self.n_epochs = n_epochs
+        self.clip_range = None if clip_range is None else float(clip_range)
         self.gamma = gamma
         self.vtrace_rho_bar = float(vtrace_rho_bar)
         self.vtrace_c_bar = float(vtrace_c_bar)
@@ -558,6 +588,8 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
             observations, actions
         )
         values, cost_values = values.flatten(), cost_values.flatten()
+        behaviour_skip_log_prob = batch["behaviour_skip_log_probs"]
+        behaviour_action_log_prob = batch["behaviour_action_log_probs"]
         with th.no_grad():
             last_values, last_cost_values = self.policy.predict_values_and_costs(
                 obs_as_tensor(batch["last_observations"], self.device)  # type: ignore[arg-type]
@@ -575,9 +607,9 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
                         end_cost_values[row].item(),
                         self.cost_horizon,
                     )
-            log_rhos = (skip_log_prob + action_log_prob).cpu().numpy().reshape(n_steps, n_trajectories) - batch[
-                "behaviour_log_probs"
-            ]
+            log_rhos = (skip_log_prob + action_log_prob).cpu().numpy().reshape(n_steps, n_trajectories) - (
+                behaviour_skip_log_prob + behaviour_action_log_prob
+            )
         trace_options = dict(log_rhos=log_rhos, rho_bar=self.vtrace_rho_bar, c_bar=self.vtrace_c_bar)
         cost_discounts = np.zeros_like(discounts) if self.cost_horizon == "myopic" else discounts
         # V-trace for the reward critic and for the cost critic, with the same importance weights
@@ -600,44 +632,82 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         def as_tensor(array: np.ndarray) -> th.Tensor:
             return th.as_tensor(array.reshape(-1), device=self.device)
 
-        # no ratio is clipped (V-trace truncates the importance weights), so the clip range is unused
-        coefficients = self._loss_coefficients(0.0, factored=self.factored_policy_loss, lagrangian_scale=self.lagrangian_scale)
-        loss = lazy_policy_gradient_loss(
-            skip_log_prob,
-            action_log_prob,
-            skip_entropy,
-            action_entropy,
-            values,
-            cost_values,
-            as_tensor(advantages),
-            as_tensor(cost_advantages),
-            as_tensor(value_targets),
-            as_tensor(cost_value_targets),
-            self.alpha,
-            coefficients,
+        samples = VTraceSamples(
+            old_values=values.detach(),
+            old_cost_values=cost_values.detach(),
+            old_skip_log_prob=as_tensor(behaviour_skip_log_prob),
+            advantages=as_tensor(advantages),
+            returns=as_tensor(value_targets),
+            cost_advantages=as_tensor(cost_advantages),
+            cost_returns=as_tensor(cost_value_targets),
         )
-        self.policy.optimizer.zero_grad()
-        loss.loss.backward()
-        grad_norm = th.nn.utils.clip_grad_norm_(self.trainable_parameters(), self.max_grad_norm)
-        self.policy.optimizer.step()
-        self._n_gradient_steps += 1
+        # Without clip_range no ratio is clipped (V-trace truncates the importance weights), so it is unused
+        coefficients = self._loss_coefficients(
+            0.0 if self.clip_range is None else self.clip_range,
+            factored=self.factored_policy_loss,
+            lagrangian_scale=self.lagrangian_scale,
+        )
+        losses = LossLog()
+        grad_norms = []
+        for epoch in range(self.n_epochs):
+            if epoch > 0:
+                values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = (
+                    self.policy.evaluate_actions(observations, actions)
+                )
+                values, cost_values = values.flatten(), cost_values.flatten()
+            if self.clip_range is None:
+                loss = lazy_policy_gradient_loss(
+                    skip_log_prob,
+                    action_log_prob,
+                    skip_entropy,
+                    action_entropy,
+                    values,
+                    cost_values,
+                    samples.advantages,
+                    samples.cost_advantages,
+                    samples.returns,
+                    samples.cost_returns,
+                    self.alpha,
+                    coefficients,
+                )
+            else:
+                loss = lazy_ppo_loss(
+                    samples,
+                    as_tensor(behaviour_action_log_prob),
+                    skip_log_prob,
+                    action_log_prob,
+                    skip_entropy,
+                    action_entropy,
+                    values,
+                    cost_values,
+                    self.alpha,
+                    coefficients,
+                )
+            losses.add(loss)
+            self.policy.optimizer.zero_grad()
+            loss.loss.backward()
+            grad_norms.append(float(th.nn.utils.clip_grad_norm_(self.trainable_parameters(), self.max_grad_norm)))
+            self.policy.optimizer.step()
+            self._n_gradient_steps += 1
         self._n_updates += 1
 
         measured = batch["deployed_skips"] + 1 if self.lagrangian_callback.measure == "deployed" else primitive_steps
         self.lagrangian_callback.record(measured.reshape(-1))
-        if self.lagrangian_callback.maybe_update(self._n_gradient_steps):
+        if self.lagrangian_callback.maybe_update(self._n_updates):
             self.logger.record("lazyact/alpha_skip_ratio", self.lagrangian_callback.last_skip_ratio)
 
         lag = self._n_updates - np.array([rollout["policy_version"] for rollout in rollouts])
-        self.logger.record("train/policy_loss", loss.policy_loss.item())
-        self.logger.record("train/value_loss", loss.value_loss.item())
-        self.logger.record("train/entropy_loss", loss.entropy_loss.item())
-        self.logger.record("train/skip_entropy_loss", loss.skip_entropy_loss.item())
-        self.logger.record("train/grad_norm", float(grad_norm))
+        self.logger.record("train/policy_loss", float(np.mean(losses.policy_losses)))
+        self.logger.record("train/value_loss", float(np.mean(losses.value_losses)))
+        self.logger.record("train/entropy_loss", float(np.mean(losses.entropy_losses)))
+        self.logger.record("train/skip_entropy_loss", float(np.mean(losses.skip_entropy_losses)))
+        self.logger.record("train/grad_norm", float(np.mean(grad_norms)))
+        if losses.clip_fractions:
+            self.logger.record("train/clip_fraction", float(np.mean(losses.clip_fractions)))
         self.logger.record("train/mean_importance_weight", float(np.exp(log_rhos).mean()))
         self.logger.record("train/policy_lag", float(lag.mean()))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self._record_lazyact(primitive_steps.reshape(-1), [loss.cost_value_loss.item()])
+        self._record_lazyact(primitive_steps.reshape(-1), losses.cost_value_losses)
 
     def _stack_rollouts(self, rollouts: list[dict[str, Any]]) -> dict[str, Any]:
         """Join actor rollouts along the trajectory axis (and offset their truncation indices)."""
