@@ -10,14 +10,19 @@ import numpy as np
 import pytest
 import torch as th
 
+from benchmarks.baselines import load_baseline
 from benchmarks.cartpole_finetune import eval_env
 from sb3_lazyact import evaluate_lazy_policy, skip_ratio
-from sb3_lazyact.quickstart import ENV_ID, finetune_lazy, pretrain_ppo
+from sb3_lazyact.quickstart import ENV_ID, PRETRAIN_KWARGS, finetune_lazy
 
 
 @pytest.fixture(scope="module")
 def pretrained():
-    ppo = pretrain_ppo(100_000, seed=0)
+    # The shipped CartPole baseline was trained with rl-zoo's hyperparameters, which are quickstart.pretrain_ppo's,
+    # on the same budget and seed: its weights equal those of pretrain_ppo(100_000, seed=0) (checked when it was
+    # switched to; loading it saves CI the 80 s of training)
+    ppo, record = load_baseline(ENV_ID, seed=0)
+    assert record["budget"] == 100_000 and record["hyperparameters"]["gamma"] == str(PRETRAIN_KWARGS["gamma"])
     result = evaluate_lazy_policy(ppo, gym.make(ENV_ID), n_eval_episodes=10, count_flops=False)
     assert result["mean_reward"] >= 475, "pre-training must solve CartPole first"
     return ppo
