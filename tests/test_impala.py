@@ -345,9 +345,10 @@ def test_killed_actor_is_replaced(local_ray):
 # rl-zoo-style per-task PPO-level settings for CartPole-v1 (learning rate, epochs, clipping, advantage
 # normalisation: the clipped surrogate on V-trace advantages, 4 passes per batch); no skip or multiplier knob is set.
 # IMPALA's single unclipped step per batch (n_epochs=1, clip_range=None) oscillated between 100 and 490 on CartPole
-# and ended under 450 on most seeds (exploration, see the README's "Scaling out")
-CARTPOLE_IMPALA = dict(learning_rate=LinearSchedule(5e-4, 0.0, 1.0), n_epochs=4, clip_range=0.2, normalize_advantage=True)
-CARTPOLE_TIMESTEPS = 250_000
+# and ended under 450 on most seeds (exploration, see the README's "Scaling out"). The budget is 750k primitive
+# steps: at eps 0.5 the learner consumes about twice the primitive steps per update, and 250k left it at 162
+CARTPOLE_IMPALA = dict(learning_rate=LinearSchedule(1e-3, 0.0, 1.0), n_epochs=4, clip_range=0.2, normalize_advantage=True)
+CARTPOLE_TIMESTEPS = 750_000
 
 
 @pytest.mark.slow
