@@ -141,7 +141,8 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
     PI gains per adjustment, so that alpha moves at LazyPPO's speed per primitive step whatever the batch settings.
 
     Units: ``total_timesteps`` and ``num_timesteps`` count primitive env steps consumed by the learner;
-    ``_num_decisions`` decisions (inferences); ``_n_updates`` and ``_n_gradient_steps`` learner steps.
+    ``_num_decisions`` decisions (inferences); ``_n_updates`` learner steps; ``_n_gradient_steps`` gradient steps
+    (``n_epochs`` per learner step).
 
     Ray: ``address=None`` starts a local Ray instance with this machine's CPUs (at least ``n_actors``) for the
     duration of each ``learn`` and shuts it down afterwards; ``address="auto"`` or ``"ray://host:10001"`` joins a
@@ -322,31 +323,26 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
             measure=alpha_measure,
         )
         self.lagrangian_callback = lagrangian_callback
+        clip_range = None if clip_range is None else float(clip_range)
+        # batch_size, n_epochs, clip_range, normalize_advantage, skip_ent_coef, cost_vf_coef and the counters
+        self._init_lazy_settings(locals())
         self.env_id = env
         self.env_kwargs = env_kwargs
         self.vec_env_kwargs = vec_env_kwargs
         self.n_actors = n_actors
         self.envs_per_actor = envs_per_actor
         self.unroll_length = unroll_length
-        self.batch_size = batch_size
         self.quantize_actors = bool(quantize_actors)
         self.address = address
         self.weight_sync_interval = weight_sync_interval
-        self.n_epochs = n_epochs
-        self.clip_range = None if clip_range is None else float(clip_range)
         self.gamma = gamma
         self.vtrace_rho_bar = float(vtrace_rho_bar)
         self.vtrace_c_bar = float(vtrace_c_bar)
         self.ent_coef = ent_coef
-        self.skip_ent_coef = skip_ent_coef
         self.vf_coef = vf_coef
-        self.cost_vf_coef = cost_vf_coef
         self.max_grad_norm = max_grad_norm
-        self.normalize_advantage = normalize_advantage
         self.factored_policy_loss = factored_policy_loss
         self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
-        self._n_gradient_steps = 0
-        self._num_decisions = 0
         self.actor_restarts = 0
         self._actors: list[Any] = []
         self._pending: dict[Any, int] = {}
@@ -562,8 +558,10 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
     def train(self, rollouts: list[dict[str, Any]]) -> None:  # type: ignore[override]
         """
         One learner step on actor rollouts: V-trace targets and advantages for both critics, the LazyAct
-        policy-gradient loss (:func:`sb3_lazyact.common.losses.lazy_policy_gradient_loss`), one Adam step, and
-        the multiplier's measurement and adjustment (``learn`` then publishes the new weights to the actors).
+        policy-gradient loss (:func:`sb3_lazyact.common.losses.lazy_policy_gradient_loss`; with ``clip_range``,
+        the clipped surrogate of :func:`sb3_lazyact.common.losses.lazy_ppo_loss` against the behaviour policy), one
+        Adam step per epoch (``n_epochs``), and the multiplier's measurement and adjustment (``learn`` then
+        publishes the new weights to the actors).
 
         :param rollouts: Outputs of :meth:`sb3_lazyact.impala.actors.LazyRolloutWorker.rollout`
         """
@@ -584,10 +582,12 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         )
         observations = obs_as_tensor(flatten_leading(batch["observations"]), self.device)  # type: ignore[arg-type]
         actions = th.as_tensor(batch["actions"].reshape(n_steps * n_trajectories, -1), device=self.device)
-        values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = self.policy.evaluate_actions(
-            observations, actions
-        )
-        values, cost_values = values.flatten(), cost_values.flatten()
+
+        def evaluate() -> tuple[th.Tensor, ...]:
+            values, cost_values, *log_probs_and_entropies = self.policy.evaluate_actions(observations, actions)
+            return values.flatten(), cost_values.flatten(), *log_probs_and_entropies
+
+        values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = evaluate()
         behaviour_skip_log_prob = batch["behaviour_skip_log_probs"]
         behaviour_action_log_prob = batch["behaviour_action_log_probs"]
         with th.no_grad():
@@ -647,14 +647,12 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
             factored=self.factored_policy_loss,
             lagrangian_scale=self.lagrangian_scale,
         )
+        old_action_log_prob = as_tensor(behaviour_action_log_prob)
         losses = LossLog()
         grad_norms = []
         for epoch in range(self.n_epochs):
             if epoch > 0:
-                values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = (
-                    self.policy.evaluate_actions(observations, actions)
-                )
-                values, cost_values = values.flatten(), cost_values.flatten()
+                values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = evaluate()
             if self.clip_range is None:
                 loss = lazy_policy_gradient_loss(
                     skip_log_prob,
@@ -673,7 +671,7 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
             else:
                 loss = lazy_ppo_loss(
                     samples,
-                    as_tensor(behaviour_action_log_prob),
+                    old_action_log_prob,
                     skip_log_prob,
                     action_log_prob,
                     skip_entropy,
