@@ -123,10 +123,15 @@ def test_band_constraint_error_and_negative_alpha():
     assert callback.constraint_error(0.75) == pytest.approx(-0.2)
     callback.update_alpha(0.75)
     assert callback.alpha == pytest.approx(-0.2)  # above the band: skipping costs reward
+    assert (callback.alpha_lower, callback.alpha_upper) == (0.0, pytest.approx(-0.2))
     callback.update_alpha(0.53)
-    assert callback.alpha == pytest.approx(-0.2)  # inside it: alpha holds
+    # inside it the upper multiplier unwinds by the distance to the upper edge (0.02), the lower one stays at 0
+    assert callback.alpha == pytest.approx(-0.18)
     callback.update_alpha(0.3)
-    assert callback.alpha == pytest.approx(0.0)
+    # under the target: the upper multiplier is released (0.25 > 0.18) and the lower one pushes (0.2)
+    assert (callback.alpha_lower, callback.alpha_upper) == (pytest.approx(0.2), 0.0)
+    callback.update_alpha(0.52)
+    assert callback.alpha == pytest.approx(0.18)  # above the target the lower multiplier unwinds by 0.02
     # without a tolerance, the paper's one-sided rule (alpha >= 0)
     one_sided = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=1.0)
     one_sided.update_alpha(0.75)
@@ -146,10 +151,60 @@ def test_band_in_the_pid_variant_and_the_loss():
     pid = PIDLagrangianCallback(target_skip_ratio=0.5, kp=1.0, ki=0.5, tolerance=0.05)
     pid.update_alpha(0.75)
     assert pid.alpha == pytest.approx(-0.2 - 0.1)
+    assert (pid.integral_lower, pid.integral_upper) == (0.0, pytest.approx(-0.1))
+    # back inside the band: the proportional term of the upper edge is +0.02 and its integral -0.09
+    pid.update_alpha(0.53)
+    assert pid.alpha == pytest.approx(-0.07)
+    # under the target: the upper controller is released at once, the lower one pushes (P 0.2 + I 0.1)
+    pid.update_alpha(0.3)
+    assert (pid.alpha_lower, pid.alpha_upper) == (pytest.approx(0.3), 0.0)
     reward, cost = th.tensor([1.0, -1.0]), th.tensor([2.0, 0.0])
     th.testing.assert_close(lagrangian_advantage(reward, cost, -0.5), (reward + 0.5 * cost) / 1.5)
     with pytest.raises(ValueError, match="skip_ratio_tolerance"):
         LagrangianCallback(target_skip_ratio=0.5, tolerance=-0.1)
+
+
+@pytest.mark.parametrize("pid", [False, True])
+def test_band_does_not_wind_up_below_the_target(pid):
+    from sb3_lazyact.common.lagrangian import PIDLagrangianCallback
+
+    # A run that overshoots the band for a while and then falls back to the target: with one multiplier that held
+    # still inside the band, the negative alpha it built up above the band stayed while the ratio crossed the band and
+    # kept pushing it down under the target. Each edge's own multiplier is released as soon as its edge is not violated.
+    if pid:
+        callback = PIDLagrangianCallback(target_skip_ratio=0.5, kp=2.0, ki=2.0, tolerance=0.05)
+    else:
+        callback = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=2.0, tolerance=0.05)
+    for measured in (0.75, 0.7, 0.7, 0.65):
+        callback.update_alpha(measured)
+    peak = callback.alpha
+    assert peak < -0.5
+    callback.update_alpha(0.52)  # back in the band, near its lower edge: the upper multiplier unwinds
+    callback.update_alpha(0.5)
+    assert peak < callback.alpha < 0.0 and callback.alpha_lower == 0.0
+    # under the target the upper multiplier unwinds at the distance to the upper edge (0.1 a step, twice the lower
+    # edge's 0.05 on which one multiplier would unwind), so after 6 adjustments nothing pushes the ratio down any
+    # more (one multiplier that held still in the band would still be at -0.6 here) and the lower one pushes it up
+    for _ in range(6):
+        callback.update_alpha(0.45)
+    assert callback.alpha_upper == 0.0 and callback.alpha > 0.0
+
+
+def test_a_multiplier_saved_with_one_alpha_loads_with_it_split_by_sign():
+    from sb3_lazyact.common.lagrangian import PIDLagrangianCallback
+
+    plain = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=1.0, tolerance=0.05)
+    state = {key: value for key, value in plain.__getstate__().items() if key not in ("alpha_lower", "alpha_upper")}
+    plain.__setstate__({**state, "alpha": -0.3})
+    assert (plain.alpha_lower, plain.alpha_upper, plain.alpha) == (0.0, -0.3, -0.3)
+    pid = PIDLagrangianCallback(target_skip_ratio=0.5, kp=1.0, ki=1.0, tolerance=0.05)
+    state = {
+        key: value
+        for key, value in pid.__getstate__().items()
+        if key not in ("alpha_lower", "alpha_upper", "integral_lower", "integral_upper", "previous_upper_error")
+    }
+    pid.__setstate__({**state, "alpha": 0.7, "integral": 0.4})
+    assert (pid.alpha, pid.integral_lower, pid.integral_upper, pid.previous_upper_error) == (0.7, 0.4, 0.0, None)
 
 
 def test_deployed_measure_reads_the_deployed_skip_lengths():

@@ -67,12 +67,15 @@ class LagrangianCallback(BaseCallback):
     configuration with G gradient steps per rollout (6 adjustments per rollout with 8 envs x 512 decisions
     and 10 epochs of 64, one per 5 rollouts with 8 x 16 decisions and 20 epochs of 128).
 
-    ``tolerance`` makes the constraint a band, ``eps <= SR <= eps + tolerance``: the error is then
-    ``eps - SR`` below the band, ``eps + tolerance - SR`` above it and 0 inside it, and alpha may become negative
-    (a negative alpha makes skipping cost reward, so a policy whose reward pushes it past the band is held at its
-    upper edge; the Lagrangian advantage divides by ``1 + |alpha|``). Without it (None) the constraint is
-    one-sided and alpha stays at or above 0, as in the paper; at target 0 there is no band either (training is
-    unconstrained).
+    ``tolerance`` makes the constraint a band, ``eps <= SR <= eps + tolerance``: two constraints, each with the
+    paper's multiplier, and alpha is their sum. The lower one, ``alpha_lower >= 0``, follows the rule above on
+    ``eps - SR``; the upper one, ``alpha_upper <= 0``, its mirror ``alpha_upper <- min(0, alpha_upper + alpha_lr *
+    scale * (eps + tolerance - SR))``. A negative alpha makes skipping cost reward, so a policy whose reward pushes it
+    past the band is held at its upper edge (the Lagrangian advantage divides by ``1 + |alpha|``); as soon as the skip
+    ratio is back under the upper edge the upper multiplier unwinds, in proportion to the distance, so it cannot keep
+    pushing the ratio down through the band and below the target (the wind-up of a single multiplier that holds
+    still inside the band). Without it (None) the constraint is one-sided and alpha stays at or above 0, as in the
+    paper; at target 0 there is no band either (training is unconstrained).
 
     :param target_skip_ratio: eps, the skip ratio to reach at least
     :param alpha_lr: eta, the step size of the multiplier (per rollout at unit error, see ``per_rollout``)
@@ -113,7 +116,9 @@ class LagrangianCallback(BaseCallback):
         self.target_skip_ratio = float(target_skip_ratio)
         self.alpha_lr = float(alpha_lr)
         self.update_interval = int(update_interval)
-        self.alpha = float(initial_alpha)
+        # alpha = alpha_lower + alpha_upper: the multipliers of SR >= eps (>= 0) and SR <= eps + tolerance (<= 0)
+        self.alpha_lower = float(initial_alpha)
+        self.alpha_upper = 0.0
         self.per_rollout = bool(per_rollout)
         if tolerance is not None:
             tolerance = check_non_negative_float("skip_ratio_tolerance", tolerance, "the width of the band above the target")
@@ -149,6 +154,32 @@ class LagrangianCallback(BaseCallback):
             return 0.0
         return (self.window_steps - self.window_decisions) / self.window_steps
 
+    @property
+    def alpha(self) -> float:
+        """The multiplier of the Lagrangian: ``alpha_lower + alpha_upper``."""
+        return self.alpha_lower + self.alpha_upper
+
+    @alpha.setter
+    def alpha(self, value: float) -> None:
+        # A value set from outside (a restart, a test) goes to the multiplier of its sign
+        self.alpha_lower, self.alpha_upper = max(0.0, float(value)), min(0.0, float(value))
+
+    def lower_error(self, measured_skip_ratio: float) -> float:
+        """
+        :param measured_skip_ratio: SR
+        :return: ``eps - SR``, the error of the constraint ``SR >= eps``
+        """
+        return self.target_skip_ratio - measured_skip_ratio
+
+    def upper_error(self, measured_skip_ratio: float) -> float:
+        """
+        :param measured_skip_ratio: SR
+        :return: ``eps + tolerance - SR``, the error of the band's upper edge (0 without a band)
+        """
+        if not self.has_band:
+            return 0.0
+        return self.target_skip_ratio + self.tolerance - measured_skip_ratio
+
     def constraint_error(self, measured_skip_ratio: float) -> float:
         """
         :param measured_skip_ratio: SR
@@ -164,11 +195,6 @@ class LagrangianCallback(BaseCallback):
         """Whether the constraint is a band: a tolerance is set and the target is above 0 (target 0 is unconstrained)."""
         return self.tolerance is not None and self.target_skip_ratio > 0.0
 
-    @property
-    def alpha_floor(self) -> float:
-        """The lowest alpha: 0 for the one-sided constraint, none (``-inf``) for a band."""
-        return -float("inf") if self.has_band else 0.0
-
     def update_alpha(self, measured_skip_ratio: float, scale: float = 1.0) -> float:
         """
         One application of the update rule.
@@ -177,7 +203,10 @@ class LagrangianCallback(BaseCallback):
         :param scale: Factor of the step size (see ``per_rollout``)
         :return: The new alpha
         """
-        self.alpha = max(self.alpha_floor, self.alpha + self.alpha_lr * scale * self.constraint_error(measured_skip_ratio))
+        step = self.alpha_lr * scale
+        self.alpha_lower = max(0.0, self.alpha_lower + step * self.lower_error(measured_skip_ratio))
+        if self.has_band:
+            self.alpha_upper = min(0.0, self.alpha_upper + step * self.upper_error(measured_skip_ratio))
         return self.alpha
 
     @property
@@ -247,7 +276,12 @@ class LagrangianCallback(BaseCallback):
                 "measure": "sampled",
             }
         )
+        state = dict(state)
+        # Models saved before the band had two multipliers kept one alpha (of either sign): it goes to the one of its sign
+        legacy_alpha = state.pop("alpha", None)
         self.__dict__.update(state)
+        if legacy_alpha is not None and "alpha_lower" not in state:
+            self.alpha = legacy_alpha
         self.locals = {}
         self.globals = {}
         self.parent = None
@@ -261,7 +295,9 @@ class PIDLagrangianCallback(LagrangianCallback):
 
     With ``kp = kd = 0`` it is the plain rule of :class:`LagrangianCallback` with ``alpha_lr = ki``. The
     proportional term reacts to the current violation without the integrator's wind-up, which damps the
-    overshoot of the skip ratio past the target.
+    overshoot of the skip ratio past the target. With a band, the upper edge has its own controller, the mirror
+    image on ``e_upper = eps + tolerance - SR`` (``I_upper <= 0``, ``alpha_upper = min(0, kp * e_upper + I_upper +
+    kd * min(0, e_upper - e_upper_prev))``), and alpha is the sum of the two (see :class:`LagrangianCallback`).
 
     :param target_skip_ratio: eps
     :param kp: Proportional gain
@@ -302,23 +338,51 @@ class PIDLagrangianCallback(LagrangianCallback):
             check_non_negative_float(name, value)
         self.kp = float(kp)
         self.kd = float(kd)
-        self.integral = float(initial_alpha)
+        # The integral terms of the lower (>= 0) and upper (<= 0) controllers, and their previous errors
+        self.integral_lower = float(initial_alpha)
+        self.integral_upper = 0.0
         self.previous_error: float | None = None
+        self.previous_upper_error: float | None = None
+
+    @property
+    def integral(self) -> float:
+        """The integral term: ``integral_lower + integral_upper``."""
+        return self.integral_lower + self.integral_upper
+
+    @integral.setter
+    def integral(self, value: float) -> None:
+        self.integral_lower, self.integral_upper = max(0.0, float(value)), min(0.0, float(value))
 
     def update_alpha(self, measured_skip_ratio: float, scale: float = 1.0) -> float:
         """
-        One PID step.
+        One PID step (of each controller, with a band).
 
         :param measured_skip_ratio: SR
         :param scale: Factor of the integral gain (see ``per_rollout``)
         :return: The new alpha
         """
-        error = self.constraint_error(measured_skip_ratio)
-        self.integral = max(self.alpha_floor, self.integral + self.alpha_lr * scale * error)
+        gain = self.alpha_lr * scale
+        error = self.lower_error(measured_skip_ratio)
+        self.integral_lower = max(0.0, self.integral_lower + gain * error)
         derivative = 0.0 if self.previous_error is None else max(0.0, error - self.previous_error)
         self.previous_error = error
-        self.alpha = max(self.alpha_floor, self.kp * error + self.integral + self.kd * derivative)
+        self.alpha_lower = max(0.0, self.kp * error + self.integral_lower + self.kd * derivative)
+        if self.has_band:
+            error = self.upper_error(measured_skip_ratio)
+            self.integral_upper = min(0.0, self.integral_upper + gain * error)
+            previous = self.previous_upper_error
+            derivative = 0.0 if previous is None else min(0.0, error - previous)
+            self.previous_upper_error = error
+            self.alpha_upper = min(0.0, self.kp * error + self.integral_upper + self.kd * derivative)
         return self.alpha
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        legacy_integral = state.pop("integral", None)
+        self.__dict__.setdefault("previous_upper_error", None)
+        super().__setstate__(state)
+        if legacy_integral is not None and "integral_lower" not in state:
+            self.integral = legacy_integral
 
 
 def make_lagrangian_callback(

@@ -114,12 +114,13 @@ def restore_multiplier_state(
     """
     state = {name: value for name, value in saved_state.items() if name not in MULTIPLIER_SETTINGS}
     pid = isinstance(callback, PIDLagrangianCallback)
-    if pid and "integral" not in state:
-        state["integral"] = float(state.get("alpha", callback.alpha))
+    if pid and "integral" not in state and "integral_lower" not in state:
+        saved_alpha = state.get("alpha_lower", 0.0) + state.get("alpha_upper", 0.0) if "alpha_lower" in state else None
+        state["integral"] = float(state.get("alpha", callback.alpha) if saved_alpha is None else saved_alpha)
         state["previous_error"] = None
     if not pid:
-        state.pop("integral", None)
-        state.pop("previous_error", None)
+        for name in ("integral", "integral_lower", "integral_upper", "previous_error", "previous_upper_error"):
+            state.pop(name, None)
     interval_changed = saved_state.get("update_interval", callback.update_interval) != callback.update_interval
     callback.__setstate__(state)
     if interval_changed:
