@@ -113,9 +113,9 @@ def test_constraint_pushes_the_skip_ratio_up_against_the_reward():
         skip_lr_scale=5.0,
         target_skip_ratio=0.5,
         alpha_lr=0.5,
-        # the paper's one-sided constraint (alpha >= 0): under the default band the multiplier winds down past 0
-        # after an overshoot on this env, whose reward opposes every skip, and the skip ratio then falls to 0-0.3
-        # at the end of the run (measured; see the README's constraint section)
+        # the paper's one-sided constraint (alpha >= 0): under the default band the deployed ratio overshoots the
+        # band on this env, whose reward opposes every skip, alpha goes negative and the ratio collapses, ending
+        # the run at 0.0-0.475 (measured; see the README's constraint section)
         skip_ratio_tolerance=None,
         policy_kwargs=dict(initial_no_skip_prob=0.98),
         seed=0,

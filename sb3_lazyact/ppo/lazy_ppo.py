@@ -147,8 +147,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param alpha_per_rollout: Scale each adjustment by ``alpha_update_interval / G`` (G the gradient steps of a
         rollout), so that alpha moves ``alpha_lr * (eps - SR)`` per rollout whatever the batch settings (see
         :class:`sb3_lazyact.LagrangianCallback`)
-    :param skip_ratio_tolerance: Hold the skip ratio in ``[eps, eps + skip_ratio_tolerance]``: above the band alpha
-        goes negative and skipping costs reward (None: the one-sided constraint ``SR >= eps``)
+    :param skip_ratio_tolerance: Hold the skip ratio in ``[eps, eps + skip_ratio_tolerance]``, with one multiplier per
+        edge (see :class:`sb3_lazyact.LagrangianCallback`): above the band alpha goes negative and skipping costs
+        reward (None: the one-sided constraint ``SR >= eps``)
     :param alpha_measure: The skip ratio the multiplier acts on: ``"sampled"`` (the training policy's) or
         ``"deployed"`` (that of the deterministic policy's skip lengths at the same decision states)
     :param cost_type: ``"ratio"``: cost per decision ``1 - (1 - eps) * n`` (zero on average exactly at the
