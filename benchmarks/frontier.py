@@ -372,11 +372,25 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
         lines.append(
             f"- repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}): fixed repeat {c['repeat_score']:.2f}, {lazy}"
         )
-    verdict = {True: "at or above", False: "below", None: "not comparable (no shared skip ratio)"}[summary["at_or_above"]]
+    at = '("at": within the larger standard deviation over seeds of the two)'
+    if summary["at_or_above"] is None:
+        verdict = "LazyPPO's frontier is not comparable with the fixed repeat's (no shared skip ratio)."
+    elif summary["at_or_above"]:
+        verdict = f"LazyPPO's frontier is at or above the fixed repeat's at every skip ratio both reach {at}."
+    else:
+        compared = [c for c in summary["comparisons"] if c["lazy_score"] is not None]
+        below = [c for c in compared if c["lazy_score"] < c["repeat_score"] - c["noise"]]
+        where = ", ".join(
+            f"repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}: {c['lazy_score']:.2f} against {c['repeat_score']:.2f})"
+            for c in below
+        )
+        verdict = (
+            f"LazyPPO's frontier is below the fixed repeat's at {where}, and at or above it at the other skip ratios "
+            f"both reach {at}."
+        )
     lines += [
         "",
-        f"**Verdict:** LazyPPO's frontier is {verdict} the fixed repeat's at every skip ratio both reach "
-        '("at": within the larger standard deviation over seeds of the two).',
+        f"**Verdict:** {verdict}",
         "",
         "Per seed:",
         "",
