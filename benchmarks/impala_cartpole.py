@@ -3,8 +3,7 @@ LazyIMPALA against LazyPPO on CartPole-v1 at the same primitive-step budget, fro
 
 Rows: SB3's ``PPO("MlpPolicy", "CartPole-v1")`` (the normalising baseline), ``LazyPPO`` with its defaults at eps 0.5,
 ``LazyIMPALA`` with ``max_skip=0`` (plain IMPALA, same code) and ``LazyIMPALA`` at eps 0.5, both with 2 local Ray
-actors and the per-task settings of the slow learning test (learning rate 1e-3 annealed, the clipped surrogate on
-V-trace advantages with 4 epochs per batch and standardised advantages; no skip or multiplier knob set). Each model is
+actors and the per-task learning rate of the slow learning test (no skip or multiplier knob set). Each model is
 evaluated deterministically on the raw env with :func:`sb3_lazyact.evaluate_lazy_policy`. The normalised score is
 ``(S - S_random) / (S_PPO - S_random)`` against the PPO of the same seed.
 
@@ -29,16 +28,12 @@ from sb3_lazyact.impala import LazyIMPALA
 
 # ---------------------------------------------------------------------------------------------------- settings
 ENV_ID = "CartPole-v1"
-TIMESTEPS = 750_000
+TIMESTEPS = 250_000
 TARGET = 0.5
 MAX_SKIP = 9
 N_ACTORS = 2
 EVAL_EPISODES = 20
-# tests/test_impala.py's CARTPOLE_IMPALA: at eps 0.5 the learner consumes about twice the primitive steps per update,
-# so the budget is 750k (250k left it at 162)
-IMPALA_KWARGS: dict[str, Any] = dict(
-    learning_rate=LinearSchedule(1e-3, 0.0, 1.0), n_epochs=4, clip_range=0.2, normalize_advantage=True
-)
+IMPALA_KWARGS: dict[str, Any] = dict(learning_rate=LinearSchedule(1e-3, 0.0, 1.0))
 
 
 def train_ppo(seed: int) -> Any:
@@ -129,9 +124,8 @@ def main() -> None:
         f"{ENV_ID} from scratch, {TIMESTEPS} primitive steps per model, seeds {args.seeds}; deterministic evaluation, "
         f"{EVAL_EPISODES} episodes on the raw env; normalised = (S - S_random) / (S_PPO - S_random) against SB3's "
         f"default PPO of the same seed (S_random: {', '.join(f'{v:.1f}' for v in random_returns.values())}). "
-        f"LazyIMPALA: {N_ACTORS} local Ray actors, learning rate 1e-3 annealed linearly to 0, n_epochs=4, "
-        "clip_range=0.2, normalize_advantage=True, every other argument default. Wall times share 2 CPU cores with "
-        "whatever else ran.",
+        f"LazyIMPALA: {N_ACTORS} local Ray actors, learning rate 1e-3 "
+        "annealed linearly to 0, every other argument default. Wall times share 2 CPU cores with whatever else ran.",
         "",
         "| model | seed | return | skip ratio | normalised | train s |",
         "|---|---|---|---|---|---|",
