@@ -1,5 +1,6 @@
 """The Lagrange multiplier that enforces the skip-ratio constraint, as an SB3 callback."""
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -363,18 +364,34 @@ class PIDLagrangianCallback(LagrangianCallback):
         """
         gain = self.alpha_lr * scale
         error = self.lower_error(measured_skip_ratio)
-        self.integral_lower = max(0.0, self.integral_lower + gain * error)
-        derivative = 0.0 if self.previous_error is None else max(0.0, error - self.previous_error)
+        self.integral_lower, self.alpha_lower = self._controller_step(
+            error, self.integral_lower, self.previous_error, gain, max
+        )
         self.previous_error = error
-        self.alpha_lower = max(0.0, self.kp * error + self.integral_lower + self.kd * derivative)
         if self.has_band:
             error = self.upper_error(measured_skip_ratio)
-            self.integral_upper = min(0.0, self.integral_upper + gain * error)
-            previous = self.previous_upper_error
-            derivative = 0.0 if previous is None else min(0.0, error - previous)
+            self.integral_upper, self.alpha_upper = self._controller_step(
+                error, self.integral_upper, self.previous_upper_error, gain, min
+            )
             self.previous_upper_error = error
-            self.alpha_upper = min(0.0, self.kp * error + self.integral_upper + self.kd * derivative)
         return self.alpha
+
+    def _controller_step(
+        self, error: float, integral: float, previous_error: float | None, gain: float, clamp: Callable[[float, float], float]
+    ) -> tuple[float, float]:
+        """
+        One PID step of one edge's controller, clamped to its sign.
+
+        :param error: The edge's error now
+        :param integral: Its integral term
+        :param previous_error: Its error at the previous step (None: no derivative term yet)
+        :param gain: The integral gain of this step
+        :param clamp: ``max`` for the lower edge (terms >= 0), ``min`` for the upper one (terms <= 0)
+        :return: The new integral term and the edge's multiplier
+        """
+        integral = clamp(0.0, integral + gain * error)
+        derivative = 0.0 if previous_error is None else clamp(0.0, error - previous_error)
+        return integral, clamp(0.0, self.kp * error + integral + self.kd * derivative)
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         state = dict(state)

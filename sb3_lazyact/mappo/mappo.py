@@ -115,8 +115,11 @@ def restore_multiplier_state(
     state = {name: value for name, value in saved_state.items() if name not in MULTIPLIER_SETTINGS}
     pid = isinstance(callback, PIDLagrangianCallback)
     if pid and "integral" not in state and "integral_lower" not in state:
-        saved_alpha = state.get("alpha_lower", 0.0) + state.get("alpha_upper", 0.0) if "alpha_lower" in state else None
-        state["integral"] = float(state.get("alpha", callback.alpha) if saved_alpha is None else saved_alpha)
+        # a plain multiplier's alpha: its two edges' sum, or the single alpha of a file saved before the split
+        if "alpha_lower" in state:
+            state["integral"] = float(state["alpha_lower"] + state.get("alpha_upper", 0.0))
+        else:
+            state["integral"] = float(state.get("alpha", callback.alpha))
         state["previous_error"] = None
     if not pid:
         for name in ("integral", "integral_lower", "integral_upper", "previous_error", "previous_upper_error"):
