@@ -184,6 +184,20 @@ def test_resume_matches_an_uninterrupted_run(tmp_path):
     assert first.lagrangian_callback.n_adjustments == (first._n_gradient_steps - 2) // 3
 
 
+def test_save_load_keeps_the_deployed_skip_rule(tmp_path, monkeypatch):
+    # saved with the default rule ("mean", not written into policy_kwargs): loaded with it, not the legacy "mode"
+    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=4, target_skip_ratio=0.5, seed=0, **SMALL)
+    assert model.policy.deterministic_skip == "mean" and "deterministic_skip" not in model.policy_kwargs
+    model.save(tmp_path / "lazy.zip")
+    assert LazyPPO.load(tmp_path / "lazy.zip").policy.deterministic_skip == "mean"
+    # a file from before the rule existed (it lacks lagrangian_scale too) loads with what it was trained with
+    monkeypatch.setattr(model, "_excluded_save_params", lambda: [*LazyPPO._excluded_save_params(model), "lagrangian_scale"])
+    model.save(tmp_path / "old.zip")
+    old = LazyPPO.load(tmp_path / "old.zip")
+    assert old.policy.deterministic_skip == "mode"
+    assert old.lagrangian_scale == "none"
+
+
 def test_heads_only_model_saves_and_loads(tmp_path):
     ppo = PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, seed=0).learn(64)
     model = LazyPPO.from_ppo(ppo, env="CartPole-v1", max_skip=2, target_skip_ratio=0.3, trainable="heads", **SMALL)

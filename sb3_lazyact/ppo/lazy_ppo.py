@@ -769,7 +769,11 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             env whose ``max_skip``, ``gamma`` or spaces differ from the saved model's
         """
         data = read_model_data(path, device=device, custom_objects=custom_objects)
-        custom_objects = {**legacy_settings(data), **(custom_objects or {})}
+        # SB3's custom_objects only replace saved entries: a setting the file lacks is set as an attribute (kwargs)
+        legacy = legacy_settings(data)
+        if "policy_kwargs" in legacy:
+            custom_objects = {"policy_kwargs": legacy.pop("policy_kwargs"), **(custom_objects or {})}
+        kwargs = {**legacy, **kwargs}
         if "vtrace_rho_bar" in data:
             raise ValueError(f"{path} is a LazyIMPALA model: load it with sb3_lazyact.impala.LazyIMPALA.load({str(path)!r})")
         if "max_skip" not in data or "lagrangian_callback" not in data:
@@ -928,7 +932,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         return model
 
 
-# Settings whose default changed, with the value a model saved before they existed was trained with
+# Settings whose default changed, with the value a model saved before they existed was trained with. Both
+# changed in one release: a file with ``lagrangian_scale`` was saved after it, so a policy_kwargs without
+# ``deterministic_skip`` there means the policy had the new default, not the legacy one
 LEGACY_SETTINGS: dict[str, Any] = {"lagrangian_scale": "none"}
 LEGACY_POLICY_SETTINGS: dict[str, Any] = {"deterministic_skip": "mode"}
 
@@ -939,14 +945,15 @@ def legacy_settings(data: dict[str, Any]) -> dict[str, Any]:
     with (not today's defaults), so that loading it does not silently change how it trains or acts.
 
     :param data: The ``data`` part of a LazyPPO zip
-    :return: Entries for ``custom_objects`` (top-level attributes, and ``policy_kwargs`` completed)
+    :return: The missing top-level attributes, and ``policy_kwargs`` completed (an entry the file has, so it goes
+        to SB3's ``custom_objects``; the attributes it lacks go to ``load``'s ``kwargs``)
     """
     settings = {name: value for name, value in LEGACY_SETTINGS.items() if name not in data}
     if "lagrangian_scale" not in data and data.get("standardize_lagrangian_terms"):
         # saved while the setting was a bool: True standardised both advantages
         settings["lagrangian_scale"] = "both"
     policy_kwargs = data.get("policy_kwargs")
-    if isinstance(policy_kwargs, dict):
+    if isinstance(policy_kwargs, dict) and "lagrangian_scale" not in data:
         missing = {name: value for name, value in LEGACY_POLICY_SETTINGS.items() if name not in policy_kwargs}
         if missing:
             settings["policy_kwargs"] = {**policy_kwargs, **missing}
