@@ -49,10 +49,9 @@ TRAIN_KWARGS: dict[str, Any] = dict(
     n_epochs=5,
     learning_rate=7e-4,
     gamma=0.99,
-    alpha_lr=0.2,
-    alpha_update_interval=100,
 )
-LAZY_KWARGS: dict[str, Any] = dict(max_skip=2, policy_kwargs=dict(initial_no_skip_prob=0.95))
+# the lazy rows set K only: the skip head and the multiplier are LazyMAPPO's defaults (LazyPPO's rule)
+LAZY_KWARGS: dict[str, Any] = dict(max_skip=2)
 DET_EPISODES, STOCH_EPISODES = 100, 50
 
 
@@ -156,8 +155,6 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
             env_fn,
             max_skip=LAZY_KWARGS["max_skip"],
             target_skip_ratio=target,
-            alpha_lr=kwargs["alpha_lr"],
-            alpha_update_interval=kwargs["alpha_update_interval"],
         )
         curve = train_with_curve(tuned, timesteps - timesteps // 2, curve_every, offset=timesteps // 2)
         finish("LazyMAPPO fine-tuned", target, tuned, curve, time.perf_counter() - start)

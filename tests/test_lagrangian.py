@@ -56,6 +56,24 @@ def test_per_rollout_alpha_moves_alpha_lr_times_the_error_per_rollout_on_any_bat
     assert unscaled.alpha == pytest.approx(10 * gradient_steps_per_rollout // 100 * 0.4 * 0.25)
 
 
+def test_per_rollout_adjusts_every_rollout_when_a_rollout_has_fewer_gradient_steps_than_the_interval():
+    # 20 gradient steps per rollout, interval 100: each rollout moves alpha by alpha_lr * (eps - SR) at once, not
+    # five times as much every fifth rollout
+    callback = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=0.4, update_interval=100, per_rollout=True)
+    for rollout in range(1, 4):
+        callback.record([1, 1, 2])
+        callback.maybe_update(20 * rollout)
+        assert callback.n_adjustments == rollout
+        assert callback.alpha == pytest.approx(rollout * 0.4 * 0.25)
+    # no train() since the last check (no new gradient steps): no adjustment
+    callback.record([1, 1, 2])
+    assert not callback.maybe_update(60)
+    # the paper's rule (per_rollout=False) keeps the interval
+    unscaled = LagrangianCallback(target_skip_ratio=0.5, alpha_lr=0.4, update_interval=100, per_rollout=False)
+    unscaled.record([1, 1, 2])
+    assert not unscaled.maybe_update(20)
+
+
 @pytest.mark.parametrize(
     "kwargs, name",
     [

@@ -521,6 +521,14 @@ def test_from_mappo_starts_acting_as_the_pretrained_mappo_and_fine_tunes(tmp_pat
     # the MAPPO's 12 steps in decisions at eps 0.4: round(12 * 0.6); the mini-batch counts decisions in both
     assert (lazy.n_steps, lazy.batch_size) == (7, 8)
     assert LazyMAPPO.from_mappo(mappo, env_fn, target_skip_ratio=0.4, n_steps=12).n_steps == 12
+    # by default the skip head starts as LazyPPO.from_ppo's: the maximum-entropy pi_k at the target (the MAPPO's own
+    # P(k = 0) = 0.99 of target 0 does not carry over)
+    default = LazyMAPPO.from_mappo(mappo, env_fn, max_skip=2, target_skip_ratio=0.4)
+    assert "initial_no_skip_prob" not in default.policy_kwargs
+    with th.no_grad():
+        probs = default.policy.distribution(th.as_tensor(np.eye(3, dtype=np.float32))).skip_distribution.distribution.probs
+    mean_skip = (probs * th.arange(3)).sum(dim=1)
+    th.testing.assert_close(mean_skip / (mean_skip + 1), th.full((3,), 0.4))
     observations = th.as_tensor(np.eye(3, dtype=np.float32))
     with th.no_grad():
         pretrained = mappo.policy.distribution(observations)

@@ -88,6 +88,7 @@ def trained_model(**kwargs: Any) -> LazyMAPPO:
         max_skip=2,
         target_skip_ratio=0.6,
         alpha_lr=1.0,
+        alpha_kp=0.0,
         alpha_update_interval=1,
     )
     params.update(kwargs)
@@ -184,6 +185,58 @@ def test_load_overrides_the_gains_of_a_pid_multiplier(tmp_path):
     callback = loaded.lagrangian_callback
     assert (callback.kp, callback.kd) == (4.0, 1.0)
     assert (callback.alpha, callback.integral, callback.previous_error) == (saved.alpha, saved.integral, saved.previous_error)
+
+
+# ---------------------------------------------------------------------------------------------------- 1b. LazyPPO's rule
+def test_the_constraint_defaults_are_lazy_ppo_s():
+    from sb3_lazyact import LazyPPO
+
+    model = make_model(target_skip_ratio=0.4)
+    single = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=2, target_skip_ratio=0.4, n_steps=8, batch_size=8)
+    mine, theirs = model.lagrangian_callback, single.lagrangian_callback
+    assert type(mine) is type(theirs) is PIDLagrangianCallback
+    for name in ("alpha_lr", "kp", "kd", "update_interval", "per_rollout", "tolerance", "measure"):
+        assert getattr(mine, name) == getattr(theirs, name), name
+    assert model.lagrangian_scale == single.lagrangian_scale == "reward"
+    assert model.policy.deterministic_skip == single.policy.deterministic_skip == "mean"
+    # the skip head starts at the maximum-entropy pi_k whose skip ratio is the target
+    with th.no_grad():
+        probs = model.policy.distribution(th.as_tensor(np.eye(3, dtype=np.float32))).skip_distribution.distribution.probs
+    mean_skip = (probs * th.arange(3)).sum(dim=1)
+    th.testing.assert_close(mean_skip / (mean_skip + 1), th.full((3,), 0.4))
+
+
+@pytest.mark.parametrize("measure", ["deployed", "sampled"])
+def test_the_multiplier_measures_the_deployed_or_the_sampled_skip_lengths(measure):
+    # pi_k = (0.6, 0, 0.4): the samples skip 0 or 2 states, the deployed rule ("mean", E[k] = 0.8) always 1
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=200), target_skip_ratio=0.4, alpha_measure=measure)
+    with th.no_grad():
+        model.policy.skip_net.weight.zero_()
+        model.policy.skip_net.bias.copy_(th.log(th.tensor([0.6, 1e-9, 0.4])))
+    model.collect_rollouts()
+    callback = model.lagrangian_callback
+    assert callback.window_decisions > 0
+    if measure == "deployed":
+        assert callback.window_steps == 2 * callback.window_decisions
+    else:
+        assert callback.window_steps != 2 * callback.window_decisions
+        assert callback.window_steps == int(model.rollout_buffer.data["primitive_steps"].sum())
+
+
+def test_a_file_saved_before_the_constraint_defaults_loads_with_its_own_settings(tmp_path, monkeypatch):
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), target_skip_ratio=0.4)
+    model.save(str(tmp_path / "new.pt"))
+    new = LazyMAPPO.load(str(tmp_path / "new.pt"), env_fn)
+    assert (new.lagrangian_scale, new.policy.deterministic_skip) == ("reward", "mean")
+    # an older file: no lagrangian_scale, no deterministic_skip in policy_kwargs, a one-sided plain multiplier
+    model.lagrangian_callback = LagrangianCallback(0.4, alpha_lr=0.05)
+    monkeypatch.setattr(model, "_excluded_save_params", lambda: [*LazyMAPPO._excluded_save_params(model), "lagrangian_scale"])
+    model.save(str(tmp_path / "old.pt"))
+    old = LazyMAPPO.load(str(tmp_path / "old.pt"), env_fn)
+    assert (old.lagrangian_scale, old.policy.deterministic_skip) == ("none", "mode")
+    callback = old.lagrangian_callback
+    assert type(callback) is LagrangianCallback
+    assert (callback.alpha_lr, callback.per_rollout, callback.tolerance, callback.measure) == (0.05, False, None, "sampled")
 
 
 # ---------------------------------------------------------------------------------------------------- 2. partial masks

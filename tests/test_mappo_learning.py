@@ -8,9 +8,9 @@ from sb3_lazyact import LazyMAPPO
 from sb3_lazyact.common.semi_mdp import decisions_per_rollout
 from sb3_lazyact.mappo import evaluate_lazy_mappo
 
-# benchmarks/mappo_benchmark.py's hyperparameters; its rollout of 100 primitive steps per agent is converted to
-# decisions at the target
-TRAIN_KWARGS = dict(n_envs=8, batch_size=800, n_epochs=5, learning_rate=7e-4, alpha_lr=0.2, alpha_update_interval=100)
+# benchmarks/mappo_benchmark.py's MAPPO hyperparameters (none of the skip head or the multiplier: those are the
+# defaults); its rollout of 100 primitive steps per agent is converted to decisions at the target
+TRAIN_KWARGS = dict(n_envs=8, batch_size=800, n_epochs=5, learning_rate=7e-4)
 PRIMITIVE_N_STEPS = 100
 
 
@@ -26,7 +26,6 @@ def train_and_evaluate(n_agents: int, target: float, timesteps: int) -> tuple[fl
         max_skip=2,
         target_skip_ratio=target,
         seed=0,
-        policy_kwargs=dict(initial_no_skip_prob=0.95),
         n_steps=decisions_per_rollout(PRIMITIVE_N_STEPS, target),
         **TRAIN_KWARGS,
     )

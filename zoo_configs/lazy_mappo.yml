@@ -1,8 +1,8 @@
 # LazyMAPPO hyperparameters (python -m sb3_lazyact.zoo train --algo lazy_mappo --env ENV_ID), in rl-zoo's
 # format. rl-zoo cannot train multi-agent envs, so sb3_lazyact.zoo trains these itself with rl-zoo's flags and
 # log layout. Env ids: a module with parallel_env (mpe2 or PettingZoo), e.g. simple_spread_v3.
-# Rollout, optimiser and multiplier settings as in benchmarks/mappo_benchmark.py (which also biases the
-# initial skip head to k = 0). n_steps counts decisions per agent: 60 is the benchmark's 100 primitive steps at
+# Rollout and optimiser settings as in benchmarks/mappo_benchmark.py; the skip head and the multiplier are
+# LazyMAPPO's defaults (LazyPPO's rule), with no per-env tuning. n_steps counts decisions per agent: 60 is the benchmark's 100 primitive steps at
 # the target, round(100 * (1 - eps)) (decisions_per_rollout in sb3_lazyact/common/semi_mdp.py). The paper's
 # multi-agent targets are 0.2 and 0.4: this file uses 0.4; for 0.2 add
 #   -params target_skip_ratio:0.2 n_steps:80
@@ -25,5 +25,3 @@ simple_spread_v3:
   normalize_value: True
   max_skip: 2
   target_skip_ratio: 0.4
-  alpha_lr: 0.2
-  alpha_update_interval: 100

@@ -63,7 +63,12 @@ class LagrangianCallback(BaseCallback):
     it is ``update_interval / G``, G the gradient steps of the last ``train()`` (``n_epochs x``
     the mini-batches of one rollout, fewer if ``target_kl`` stopped it early): there are ``G /
     update_interval`` adjustments per rollout, so alpha moves by ``alpha_lr * (eps - SR)`` per rollout on
-    every configuration, the same unit in which PPO's clipping bounds how far the policy itself moves.
+    every configuration, the same unit in which PPO's clipping bounds how far the policy itself moves. A
+    configuration with fewer than ``update_interval`` gradient steps per rollout is adjusted once per rollout
+    (``scale = 1``) rather than once per several rollouts in a larger step: a rollout is where a new skip ratio
+    is measured, and the larger, later step on an older measurement made the loop oscillate (measured on
+    simple_spread with LazyMAPPO's defaults, 10 gradient steps per rollout: alpha swung between -8 and +7 and the
+    deployed skip ratio ended at 0.17 for a target of 0.4; adjusted every rollout, alpha stayed within +-1).
     Without it (``per_rollout=False``, the default: ``scale = 1``) alpha moves ``G / update_interval`` times as fast on a
     configuration with G gradient steps per rollout (6 adjustments per rollout with 8 envs x 512 decisions
     and 10 epochs of 64, one per 5 rollouts with 8 x 16 decisions and 20 epochs of 128).
@@ -224,14 +229,19 @@ class LagrangianCallback(BaseCallback):
         :param gradient_steps: Total gradient steps of the algorithm so far
         :return: Whether alpha was adjusted
         """
-        if gradient_steps > self.previous_gradient_steps:
+        trained = gradient_steps > self.previous_gradient_steps
+        if trained:
             self.rollout_gradient_steps = gradient_steps - self.previous_gradient_steps
         self.previous_gradient_steps = gradient_steps
         due = gradient_steps // self.update_interval - self.n_adjustments
+        scale = self.step_scale
+        if self.per_rollout and trained and due <= 0 and self.rollout_gradient_steps < self.update_interval:
+            # fewer gradient steps per rollout than update_interval: once per rollout, by alpha_lr * error (waiting
+            # for the interval would only act later, in a larger step, on a skip ratio measured longer ago)
+            due, scale = 1, 1.0
         if due <= 0 or self.window_steps == 0:
             return False
         measured = self.window_skip_ratio
-        scale = self.step_scale
         for _ in range(due):
             self.update_alpha(measured, scale)
         self.n_adjustments += due

@@ -26,11 +26,13 @@ from sb3_lazyact.common.lagrangian import (
     check_target_skip_ratio,
     make_lagrangian_callback,
 )
-from sb3_lazyact.common.losses import LossLog, lazy_ppo_loss
+from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
+from sb3_lazyact.common.policies import default_skip_initialisation
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_per_rollout
 from sb3_lazyact.common.training import LazyAlgorithmMixin, on_policy_arguments, set_learning_rate, walk_callbacks
 from sb3_lazyact.common.validation import (
+    check_choice,
     check_finite_step,
     check_int_at_least,
     check_lazy_settings,
@@ -86,7 +88,11 @@ PRE_SB3_SAVED_KEYS = ("policy_class", "init_kwargs", "policy", "optimizer", "lag
 
 # Attributes of a saved multiplier that are settings (constructor arguments), not state: on load, arguments given
 # to LazyMAPPO.load override them while alpha, the counters and the measurement window are restored
-MULTIPLIER_SETTINGS = ("target_skip_ratio", "alpha_lr", "update_interval", "kp", "kd")
+MULTIPLIER_SETTINGS = ("target_skip_ratio", "alpha_lr", "update_interval", "kp", "kd", "per_rollout", "tolerance", "measure")
+# The settings of a file saved before LazyMAPPO took LazyPPO's constraint defaults (a file without
+# lagrangian_scale): raw advantages, and the mode of pi_k deployed (its multiplier's own settings are in the file)
+LEGACY_SETTINGS: dict[str, Any] = {"lagrangian_scale": "none"}
+LEGACY_POLICY_SETTINGS: dict[str, Any] = {"deterministic_skip": "mode"}
 
 
 def restore_multiplier_state(
@@ -113,6 +119,8 @@ def restore_multiplier_state(
         restarts at this value
     """
     state = {name: value for name, value in saved_state.items() if name not in MULTIPLIER_SETTINGS}
+    # the callback's own settings go through __setstate__ too (it fills the settings a state lacks with legacy values)
+    state.update({name: getattr(callback, name) for name in MULTIPLIER_SETTINGS if hasattr(callback, name)})
     pid = isinstance(callback, PIDLagrangianCallback)
     if pid and "integral" not in state and "integral_lower" not in state:
         # a plain multiplier's alpha: its two edges' sum, or the single alpha of a file saved before the split
@@ -169,6 +177,7 @@ class PendingDecision:
     planned_steps: int
     episode_start: bool
     start_time: int
+    deployed_skip: int = 0
     reward: float = 0.0
     steps: int = 0
 
@@ -188,7 +197,12 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     masks (``observation["action_mask"]`` or ``info["action_mask"]``, ``Discrete`` action spaces) and a queued
     action becomes unavailable, the queue is cleared and the agent decides afresh (an inference like any other);
     masked actions get zero probability in the action head. The Lagrange multiplier
-    alpha follows :class:`sb3_lazyact.LagrangianCallback` (once per ``alpha_update_interval`` gradient steps).
+    alpha follows LazyPPO's rule (:class:`sb3_lazyact.LagrangianCallback`, the same defaults): a PI controller
+    (``alpha_kp``, integral gain ``alpha_lr``) adjusted once per ``alpha_update_interval`` gradient steps in steps
+    scaled per rollout, on the skip ratio the deployed policy would have at the training decision states, holding
+    it in the band ``[eps, eps + skip_ratio_tolerance]``; alpha weighs the cost in standard deviations of the
+    reward advantage (``lagrangian_scale="reward"``). The skip head starts as LazyPPO's does
+    (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target).
     ``max_skip=0`` is plain MAPPO with the same code.
 
     Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
@@ -234,12 +248,18 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param cost_type: ``"ratio"``: cost ``1 - (1 - eps) * n`` per decision; ``"constant"``: 1 per decision
         (the LazyAct authors' form)
     :param cost_horizon: ``"myopic"`` (cost advantage ``c_t - C(s_t)``) or ``"discounted"``
-    :param alpha_lr: Step size of the multiplier
+    :param alpha_lr: Step size (integral gain) of the multiplier, per rollout at unit error with ``alpha_per_rollout``
     :param alpha_update_interval: Gradient steps between two multiplier adjustments
     :param initial_alpha: Starting alpha
     :param alpha_kp: Proportional gain; ``alpha_kp`` or ``alpha_kd`` > 0 makes the multiplier a PID Lagrangian
         (:class:`sb3_lazyact.common.lagrangian.PIDLagrangianCallback`, integral gain ``alpha_lr``)
     :param alpha_kd: Derivative gain of the PID Lagrangian
+    :param alpha_per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout
+        whatever the number of gradient steps per rollout (see :class:`sb3_lazyact.LagrangianCallback`)
+    :param skip_ratio_tolerance: Width of the band above the target (None: the one-sided constraint of the paper)
+    :param alpha_measure: ``"deployed"`` (the skip ratio of the ``deterministic_skip`` rule at the training
+        decision states) or ``"sampled"`` (that of the skip lengths drawn)
+    :param lagrangian_scale: Units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see :class:`sb3_lazyact.LazyPPO`)
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
@@ -287,11 +307,15 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         target_skip_ratio: float = 0.0,
         cost_type: str = "ratio",
         cost_horizon: str = "myopic",
-        alpha_lr: float = 0.05,
+        alpha_lr: float = 2.0,
         alpha_update_interval: int = 100,
         initial_alpha: float = 0.0,
-        alpha_kp: float = 0.0,
+        alpha_kp: float = 2.0,
         alpha_kd: float = 0.0,
+        alpha_per_rollout: bool = True,
+        skip_ratio_tolerance: float | None = 0.05,
+        alpha_measure: str = "deployed",
+        lagrangian_scale: str = "reward",
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
         n_steps: int | None = None,
@@ -345,8 +369,19 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if not isinstance(policy, str) and not (isinstance(policy, type) and issubclass(policy, LazyMAPPOPolicy)):
             raise TypeError(f"policy must be one of {sorted(self.policy_aliases)} or a LazyMAPPOPolicy class, got {policy!r}")
         self.lagrangian_callback = make_lagrangian_callback(
-            target_skip_ratio, self.max_skip, alpha_lr, alpha_update_interval, initial_alpha, alpha_kp, alpha_kd
+            target_skip_ratio,
+            self.max_skip,
+            alpha_lr,
+            alpha_update_interval,
+            initial_alpha,
+            alpha_kp,
+            alpha_kd,
+            per_rollout=alpha_per_rollout,
+            tolerance=skip_ratio_tolerance,
+            measure=alpha_measure,
         )
+        self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
+        policy_kwargs = default_skip_initialisation(policy_kwargs, target_skip_ratio)
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
@@ -449,7 +484,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         max_skip: int = 2,
         target_skip_ratio: float = 0.0,
         trainable: str = "all",
-        initial_no_skip_prob: float = 0.95,
+        initial_no_skip_prob: float | None = None,
+        initial_skip_ratio: float | None = None,
         **kwargs: Any,
     ) -> SelfLazyMAPPO:
         """
@@ -459,9 +495,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         The actor's and the critic's features extractors and MLPs, the reward and cost value heads, the value
         normaliser and the action head (its weight on ``onehot(k)`` copied from the pre-trained ``k = 0`` column to
         every k, so the action does not depend on k at first) are copied, so the new model acts as the MAPPO did.
-        The skip head starts with zero weights and a bias that picks ``k = 0`` with probability
-        ``initial_no_skip_prob``. The optimiser and the counters start afresh; ``num_timesteps`` counts the
-        fine-tuning steps.
+        The skip head starts with zero weights and a bias: by default, as in ``LazyPPO.from_ppo``, the maximum-entropy
+        ``pi_k`` whose skip ratio is ``target_skip_ratio`` (see
+        :func:`sb3_lazyact.common.policies.default_skip_initialisation`). The optimiser and the counters start
+        afresh; ``num_timesteps`` counts the fine-tuning steps.
 
         Hyperparameters (``n_envs``, learning rate, rollout and PPO settings, ``normalize_value``, ``use_agent_id``,
         ``seed``, ``policy_kwargs``, the policy class) default to the MAPPO's; ``kwargs`` override them and pass any
@@ -477,7 +514,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         :param max_skip: K of the new model
         :param target_skip_ratio: eps
         :param trainable: ``"all"`` or ``"heads"`` (see the class docstring)
-        :param initial_no_skip_prob: Initial ``P(k = 0)`` of the skip head
+        :param initial_no_skip_prob: Start the skip head at ``P(k = 0) = initial_no_skip_prob`` (the rest uniform)
+            instead of the default
+        :param initial_skip_ratio: Start the skip head at the maximum-entropy ``pi_k`` with this skip ratio instead
+            of the default (``target_skip_ratio``)
         :return: The model
         """
         if isinstance(mappo_model, str) or hasattr(mappo_model, "__fspath__"):
@@ -494,9 +534,17 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         arguments["n_steps"] = decisions_per_rollout(
             mappo_model.n_steps, check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
         )
-        policy_kwargs = dict(mappo_model.policy_kwargs or {})
+        # the MAPPO's own skip initialisation (that of k = 0 only) does not carry over
+        policy_kwargs = {
+            name: value
+            for name, value in (mappo_model.policy_kwargs or {}).items()
+            if name not in ("initial_no_skip_prob", "initial_skip_ratio")
+        }
         policy_kwargs.update(kwargs.pop("policy_kwargs", None) or {})
-        policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
+        if initial_no_skip_prob is not None:
+            policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
+        if initial_skip_ratio is not None:
+            policy_kwargs["initial_skip_ratio"] = initial_skip_ratio
         arguments.update(kwargs)
         model = cls(
             mappo_model.policy_class,  # type: ignore[arg-type]
@@ -644,7 +692,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             agent_index=self.env.agent_index[agent],
             start_time=pending.start_time,
         )
-        self.lagrangian_callback.record([pending.steps])
+        # the multiplier measures the steps the decision ran, or those the deployed policy would have planned there
+        deployed = self.lagrangian_callback.measure == "deployed"
+        self.lagrangian_callback.record([pending.deployed_skip + 1 if deployed else pending.steps])
 
     def _decide(self) -> int:
         """
@@ -672,11 +722,14 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         with th.no_grad():
             obs_tensor = th.as_tensor(observations, device=self.device)
             mask_tensor = None if masks is None else th.as_tensor(masks, device=self.device)
-            actions, skip_log_probs, action_log_probs = self.policy.act(obs_tensor, mask_tensor)
+            actions, skip_log_probs, action_log_probs, deployed_skips = self.policy.act_with_deployed_skip(
+                obs_tensor, mask_tensor
+            )
         values, cost_values = self._critic_values(critic_observations)
         actions_np = actions.cpu().numpy()
         skip_np = skip_log_probs.cpu().numpy()
         action_np = action_log_probs.cpu().numpy()
+        deployed_np = deployed_skips.cpu().numpy()
         for row, (env_idx, agent) in enumerate(deciders):
             flat = actions_np[row]
             env_action = decode_inner_action(flat[1:], self.env.action_space)
@@ -693,6 +746,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 skip_log_prob=float(skip_np[row]),
                 action_log_prob=float(action_np[row]),
                 planned_steps=round(float(flat[0])) + 1,
+                deployed_skip=int(deployed_np[row]),
                 episode_start=self._episode_start[env_idx].get(agent, False),
                 start_time=int(self._env_time[env_idx]),
             )
@@ -869,7 +923,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if self.normalize_value:
             self.value_normalizer.update(buffer.data["returns"].astype(np.float64))
         value_scale = self._value_scale() if self.normalize_value else None
-        coefficients = self._loss_coefficients(float(self.clip_range))
+        coefficients = self._loss_coefficients(float(self.clip_range), lagrangian_scale=self.lagrangian_scale)
         alpha = self.alpha
         self.policy.set_training_mode(True)
         losses = LossLog()
@@ -1084,7 +1138,14 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             alpha_update_interval=saved_callback.update_interval,
             alpha_kp=getattr(saved_callback, "kp", 0.0),
             alpha_kd=getattr(saved_callback, "kd", 0.0),
+            alpha_per_rollout=getattr(saved_callback, "per_rollout", False),
+            skip_ratio_tolerance=getattr(saved_callback, "tolerance", None),
+            alpha_measure=getattr(saved_callback, "measure", "sampled"),
         )
+        if "lagrangian_scale" not in data:
+            # saved before LazyMAPPO had LazyPPO's constraint defaults: it loads with the settings it was trained with
+            arguments.update(LEGACY_SETTINGS)
+            arguments["policy_kwargs"] = {**LEGACY_POLICY_SETTINGS, **(data.get("policy_kwargs") or {})}
         arguments.update(kwargs)
         model = cls(policy_class, env_fn, device=device, _init_setup_model=False, **arguments)  # type: ignore[arg-type]
         saved, current = data.get("env_signature"), model.env_signature

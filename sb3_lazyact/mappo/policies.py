@@ -11,7 +11,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Combine
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_lazyact.common.distributions import SkipActionDistribution
+from sb3_lazyact.common.distributions import SkipActionDistribution, deterministic_skip_length
 from sb3_lazyact.common.policies import LazyActorCriticPolicy
 
 # Keys of the critic's observation (a Dict: gymnasium orders them by name, and so does the default extractor)
@@ -129,7 +129,7 @@ class LazyMAPPOPolicy(LazyActorCriticPolicy):
     :param critic_features_extractor_class: Features extractor of the critic
     :param critic_features_extractor_kwargs: Its keyword arguments (for ``CombinedExtractor``, ``normalized_image``
         defaults to ``not normalize_images``)
-    :param deterministic_skip: The deployed skip rule (see :class:`LazyActorCriticPolicy`; ``"mode"`` here)
+    :param deterministic_skip: The deployed skip rule (see :class:`LazyActorCriticPolicy`)
     :param kwargs: The other arguments of :class:`LazyActorCriticPolicy`
     """
 
@@ -141,7 +141,7 @@ class LazyMAPPOPolicy(LazyActorCriticPolicy):
         critic_observation_space: spaces.Dict | None = None,
         critic_features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
         critic_features_extractor_kwargs: dict[str, Any] | None = None,
-        deterministic_skip: str = "mode",
+        deterministic_skip: str = "mean",
         share_features_extractor: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -216,10 +216,23 @@ class LazyMAPPOPolicy(LazyActorCriticPolicy):
         :param deterministic: Take the modes (the ``deterministic_skip`` rule for k) instead of sampling
         :return: Flat actions ``[k, *a]``, ``log pi_k(k | o)`` and ``log pi_a(a | o, k)``
         """
+        return self.act_with_deployed_skip(observations, masks, deterministic)[:3]  # type: ignore[return-value]
+
+    def act_with_deployed_skip(
+        self, observations: th.Tensor, masks: Any = None, deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """
+        :meth:`act`, plus the skip length the deployed policy (``deterministic=True``, the ``deterministic_skip``
+        rule) would take at each state, from the same forward pass (what the multiplier measures with
+        ``alpha_measure="deployed"``).
+
+        :return: The outputs of :meth:`act` and the deployed skip lengths (int64, shape ``(batch,)``)
+        """
         distribution = self.distribution(observations, masks)
         actions = distribution.get_actions(deterministic=deterministic)
         skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
-        return actions, skip_log_prob, action_log_prob
+        deployed_skips = deterministic_skip_length(distribution.skip_distribution.distribution.logits, self.deterministic_skip)
+        return actions, skip_log_prob, action_log_prob, deployed_skips
 
     def forward(  # type: ignore[override]
         self, obs: PyTorchObs, deterministic: bool = False, action_masks: Any = None
