@@ -89,7 +89,10 @@ def test_from_ppo_keeps_the_vec_normalize_observation_statistics():
 
 # ---------------------------------------------------------------- the multiplier passed again in callback=
 def test_the_models_own_multiplier_in_callback_is_not_run_twice():
-    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=3, alpha_update_interval=10**6, seed=0, **SMALL)
+    # the paper's rule (not per rollout) with an interval never reached: no adjustment empties the window
+    model = LazyPPO(
+        "MlpPolicy", "CartPole-v1", max_skip=3, alpha_update_interval=10**6, alpha_per_rollout=False, seed=0, **SMALL
+    )
     model.learn(300, callback=[model.lagrangian_callback])
     assert model.lagrangian_callback.window_decisions == model.num_decisions
     first = model.num_decisions

@@ -249,7 +249,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         (the LazyAct authors' form)
     :param cost_horizon: ``"myopic"`` (cost advantage ``c_t - C(s_t)``) or ``"discounted"``
     :param alpha_lr: Step size (integral gain) of the multiplier, per rollout at unit error with ``alpha_per_rollout``
-    :param alpha_update_interval: Gradient steps between two multiplier adjustments
+    :param alpha_update_interval: Gradient steps between two multiplier adjustments; with ``alpha_per_rollout``, a
+        rollout of fewer gradient steps is adjusted once
     :param initial_alpha: Starting alpha
     :param alpha_kp: Proportional gain; ``alpha_kp`` or ``alpha_kd`` > 0 makes the multiplier a PID Lagrangian
         (:class:`sb3_lazyact.common.lagrangian.PIDLagrangianCallback`, integral gain ``alpha_lr``)

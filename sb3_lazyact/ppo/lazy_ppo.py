@@ -139,14 +139,15 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         training unconstrained (alpha stays 0).
     :param alpha_lr: eta, the step size (integral gain) of the multiplier: per rollout at unit error with
         ``alpha_per_rollout``, else per adjustment
-    :param alpha_update_interval: Gradient steps between two multiplier adjustments (the paper: 100)
+    :param alpha_update_interval: Gradient steps between two multiplier adjustments (the paper: 100); with
+        ``alpha_per_rollout``, a rollout of fewer gradient steps is adjusted once
     :param initial_alpha: Starting value of alpha
     :param alpha_kp: Proportional gain; with ``alpha_kp`` or ``alpha_kd`` > 0 the multiplier is a PID Lagrangian
         (:class:`sb3_lazyact.common.lagrangian.PIDLagrangianCallback`) whose integral gain is ``alpha_lr``
     :param alpha_kd: Derivative gain of the PID Lagrangian
     :param alpha_per_rollout: Scale each adjustment by ``alpha_update_interval / G`` (G the gradient steps of a
-        rollout), so that alpha moves ``alpha_lr * (eps - SR)`` per rollout whatever the batch settings (see
-        :class:`sb3_lazyact.LagrangianCallback`)
+        rollout; one adjustment of scale 1 per rollout when G < ``alpha_update_interval``), so that alpha moves
+        ``alpha_lr * (eps - SR)`` per rollout whatever the batch settings (see :class:`sb3_lazyact.LagrangianCallback`)
     :param skip_ratio_tolerance: Hold the skip ratio in ``[eps, eps + skip_ratio_tolerance]``, with one multiplier per
         edge (see :class:`sb3_lazyact.LagrangianCallback`): above the band alpha goes negative and skipping costs
         reward (None: the one-sided constraint ``SR >= eps``)
