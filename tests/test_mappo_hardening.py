@@ -90,6 +90,9 @@ def trained_model(**kwargs: Any) -> LazyMAPPO:
         alpha_lr=1.0,
         alpha_kp=0.0,
         alpha_update_interval=1,
+        # the paper's rule, whose interval bookkeeping the load tests check (per rollout, a rollout of fewer
+        # gradient steps than the interval is adjusted once)
+        alpha_per_rollout=False,
     )
     params.update(kwargs)
     model = make_model(**params)
