@@ -181,7 +181,8 @@ def test_resume_matches_an_uninterrupted_run(tmp_path):
     assert first.alpha == straight.alpha
     for p, q in zip(first.policy.parameters(), straight.policy.parameters(), strict=False):
         th.testing.assert_close(p, q)
-    assert first.lagrangian_callback.n_adjustments == (first._n_gradient_steps - 2) // 3
+    # 2 gradient steps per rollout, fewer than the interval of 3: one adjustment at each rollout start after a train()
+    assert first.lagrangian_callback.n_adjustments == (first._n_gradient_steps - 2) // 2
 
 
 def test_save_load_keeps_the_deployed_skip_rule(tmp_path, monkeypatch):
