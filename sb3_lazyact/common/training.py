@@ -42,6 +42,35 @@ ON_POLICY_ARGUMENTS = (
 LAZY_PPO_SETTINGS = ("batch_size", "n_epochs", "clip_range", "normalize_advantage", "skip_ent_coef", "cost_vf_coef")
 
 
+# Settings whose default changed, with the value a model saved before they existed was trained with. Both
+# changed in one release: a file with ``lagrangian_scale`` was saved after it, so a policy_kwargs without
+# ``deterministic_skip`` there means the policy had the new default, not the legacy one
+LEGACY_SETTINGS: dict[str, Any] = {"lagrangian_scale": "none"}
+LEGACY_POLICY_SETTINGS: dict[str, Any] = {"deterministic_skip": "mode"}
+
+
+def legacy_settings(data: dict[str, Any]) -> dict[str, Any]:
+    """
+    The settings a saved model lacks because it was saved before they existed, with the values it was trained
+    with (not today's defaults), so that loading it does not silently change how it trains or acts.
+
+    :param data: The ``data`` part of a LazyPPO or LazyMAPPO zip
+    :return: The missing top-level attributes, and ``policy_kwargs`` completed (``LazyPPO.load`` gives the latter,
+        an entry the file has, to SB3's ``custom_objects`` and the attributes to ``load``'s ``kwargs``; ``LazyMAPPO.load``
+        passes all of them to the constructor)
+    """
+    settings = {name: value for name, value in LEGACY_SETTINGS.items() if name not in data}
+    if "lagrangian_scale" not in data and data.get("standardize_lagrangian_terms"):
+        # saved while the setting was a bool: True standardised both advantages
+        settings["lagrangian_scale"] = "both"
+    policy_kwargs = data.get("policy_kwargs")
+    if isinstance(policy_kwargs, dict) and "lagrangian_scale" not in data:
+        missing = {name: value for name, value in LEGACY_POLICY_SETTINGS.items() if name not in policy_kwargs}
+        if missing:
+            settings["policy_kwargs"] = {**policy_kwargs, **missing}
+    return settings
+
+
 def _pick(arguments: Mapping[str, Any], names: tuple[str, ...]) -> dict[str, Any]:
     missing = [name for name in names if name not in arguments]
     if missing:

@@ -30,7 +30,13 @@ from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
 from sb3_lazyact.common.policies import default_skip_initialisation
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_per_rollout
-from sb3_lazyact.common.training import LazyAlgorithmMixin, on_policy_arguments, set_learning_rate, walk_callbacks
+from sb3_lazyact.common.training import (
+    LazyAlgorithmMixin,
+    legacy_settings,
+    on_policy_arguments,
+    set_learning_rate,
+    walk_callbacks,
+)
 from sb3_lazyact.common.validation import (
     check_choice,
     check_finite_step,
@@ -89,10 +95,6 @@ PRE_SB3_SAVED_KEYS = ("policy_class", "init_kwargs", "policy", "optimizer", "lag
 # Attributes of a saved multiplier that are settings (constructor arguments), not state: on load, arguments given
 # to LazyMAPPO.load override them while alpha, the counters and the measurement window are restored
 MULTIPLIER_SETTINGS = ("target_skip_ratio", "alpha_lr", "update_interval", "kp", "kd", "per_rollout", "tolerance", "measure")
-# The settings of a file saved before LazyMAPPO took LazyPPO's constraint defaults (a file without
-# lagrangian_scale): raw advantages, and the mode of pi_k deployed (its multiplier's own settings are in the file)
-LEGACY_SETTINGS: dict[str, Any] = {"lagrangian_scale": "none"}
-LEGACY_POLICY_SETTINGS: dict[str, Any] = {"deterministic_skip": "mode"}
 
 
 def restore_multiplier_state(
@@ -1143,10 +1145,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             skip_ratio_tolerance=getattr(saved_callback, "tolerance", None),
             alpha_measure=getattr(saved_callback, "measure", "sampled"),
         )
-        if "lagrangian_scale" not in data:
-            # saved before LazyMAPPO had LazyPPO's constraint defaults: it loads with the settings it was trained with
-            arguments.update(LEGACY_SETTINGS)
-            arguments["policy_kwargs"] = {**LEGACY_POLICY_SETTINGS, **(data.get("policy_kwargs") or {})}
+        # saved before LazyMAPPO had LazyPPO's constraint defaults: it loads with the settings it was trained with
+        arguments.update(legacy_settings(data))
         arguments.update(kwargs)
         model = cls(policy_class, env_fn, device=device, _init_setup_model=False, **arguments)  # type: ignore[arg-type]
         saved, current = data.get("env_signature"), model.env_signature

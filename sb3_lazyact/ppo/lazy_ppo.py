@@ -49,6 +49,7 @@ from sb3_lazyact.common.training import (
     LazyAlgorithmMixin,
     PrimitiveStepProgressBar,
     callbacks_as_list,
+    legacy_settings,
     on_policy_arguments,
     walk_callbacks,
 )
@@ -931,34 +932,6 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         copy_ppo_weights(ppo_policy, model.policy)
         model._build_lazy_optimizer()
         return model
-
-
-# Settings whose default changed, with the value a model saved before they existed was trained with. Both
-# changed in one release: a file with ``lagrangian_scale`` was saved after it, so a policy_kwargs without
-# ``deterministic_skip`` there means the policy had the new default, not the legacy one
-LEGACY_SETTINGS: dict[str, Any] = {"lagrangian_scale": "none"}
-LEGACY_POLICY_SETTINGS: dict[str, Any] = {"deterministic_skip": "mode"}
-
-
-def legacy_settings(data: dict[str, Any]) -> dict[str, Any]:
-    """
-    The settings a saved model lacks because it was saved before they existed, with the values it was trained
-    with (not today's defaults), so that loading it does not silently change how it trains or acts.
-
-    :param data: The ``data`` part of a LazyPPO zip
-    :return: The missing top-level attributes, and ``policy_kwargs`` completed (an entry the file has, so it goes
-        to SB3's ``custom_objects``; the attributes it lacks go to ``load``'s ``kwargs``)
-    """
-    settings = {name: value for name, value in LEGACY_SETTINGS.items() if name not in data}
-    if "lagrangian_scale" not in data and data.get("standardize_lagrangian_terms"):
-        # saved while the setting was a bool: True standardised both advantages
-        settings["lagrangian_scale"] = "both"
-    policy_kwargs = data.get("policy_kwargs")
-    if isinstance(policy_kwargs, dict) and "lagrangian_scale" not in data:
-        missing = {name: value for name, value in LEGACY_POLICY_SETTINGS.items() if name not in policy_kwargs}
-        if missing:
-            settings["policy_kwargs"] = {**policy_kwargs, **missing}
-    return settings
 
 
 def read_model_data(
