@@ -6,7 +6,8 @@ for each eps, nothing else set, ``learn(budget)`` (primitive steps for both); de
 seeded episodes. The normalised score is ``(S - S_random) / (S_PPO - S_random)`` with S_PPO the default PPO of the
 same seed; issue 13 asks for at least 0.95 at eps 0 and 0.5, and at eps 0 for no skipping that was not asked for.
 
-    python -m benchmarks.from_scratch --tasks CartPole-v1 Acrobot-v1 --seeds 0 1 2 --workers 2
+    python -m benchmarks.from_scratch --tasks CartPole-v1 --seeds 0 1 2 --workers 2
+    python -m benchmarks.from_scratch --tasks Acrobot-v1 --seeds 0 1 2 --workers 2 --name from_scratch_acrobot
 """
 
 import argparse
@@ -98,6 +99,7 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--targets", nargs="+", type=float, default=list(TARGETS))
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--name", default="from_scratch", help="base name of the table in benchmarks/results/")
     args = parser.parse_args()
     jobs = [
         {"task": task, "seed": seed, "eps": eps, "budget": BUDGETS[task]}
@@ -110,7 +112,7 @@ def main() -> None:
             rows = pool.map(run_job, jobs, chunksize=1)
     else:
         rows = [run_job(job) for job in jobs]
-    write_results("from_scratch", markdown(rows, args.tasks, args.targets), {"rows": rows})
+    write_results(args.name, markdown(rows, args.tasks, args.targets), {"rows": rows})
 
 
 if __name__ == "__main__":

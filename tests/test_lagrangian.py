@@ -238,8 +238,18 @@ def test_deployed_measure_reads_the_deployed_skip_lengths():
     sampled.locals = callback.locals
     sampled._on_step()
     assert (sampled.window_decisions, sampled.window_steps) == (2, 2)
-    with pytest.raises(ValueError, match=r"alpha_measure must be one of \('sampled', 'deployed'\), got 'mode'"):
+    with pytest.raises(ValueError, match=r"alpha_measure must be one of \('sampled', 'deployed', 'evaluation'\), got 'mode'"):
         LagrangianCallback(target_skip_ratio=0.5, measure="mode")
+    # "evaluation" needs an algorithm that plays evaluation episodes for the multiplier: LazyPPO refuses it
+    with pytest.raises(ValueError, match=r"one of \('sampled', 'deployed'\), got 'evaluation'.*LazyMAPPO"):
+        LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, alpha_measure="evaluation")
+    with pytest.raises(ValueError, match=r"got 'evaluation'"):
+        LazyPPO(
+            "MlpPolicy",
+            "CartPole-v1",
+            target_skip_ratio=0.5,
+            lagrangian_callback=LagrangianCallback(target_skip_ratio=0.5, measure="evaluation"),
+        )
     # in LazyPPO (the default measure): the maximum-entropy start at 0.8 has E[k] = 4, so the deployed policy
     # ("mean" rule) skips 4 of 5 states; with the mode rule its mode is k = 0 and it skips none
     for rule, steps_per_decision in (("mean", 5), ("mode", 1)):

@@ -226,6 +226,45 @@ def test_the_multiplier_measures_the_deployed_or_the_sampled_skip_lengths(measur
         assert callback.window_steps == int(model.rollout_buffer.data["primitive_steps"].sum())
 
 
+def test_the_evaluation_measure_counts_deployed_episodes_and_no_training_decision():
+    # pi_k = (0.6, 0, 0.4): the samples skip 0 or 2 states, the deployed rule ("mean") always 1
+    model = make_model(
+        env_kwargs=dict(die_agent=None, max_steps=12), target_skip_ratio=0.4, alpha_measure="evaluation", alpha_eval_episodes=3
+    )
+    with th.no_grad():
+        model.policy.skip_net.weight.zero_()
+        model.policy.skip_net.bias.copy_(th.log(th.tensor([0.6, 1e-9, 0.4])))
+    model.collect_rollouts()  # nothing trained yet: nothing to measure, and the rollout's decisions do not count
+    callback = model.lagrangian_callback
+    assert (callback.window_decisions, callback.window_steps) == (0, 0)
+    model._measure_deployed_episodes()
+    # 3 episodes x 3 agents x 12 steps, one decision per 2 steps
+    assert (callback.window_decisions, callback.window_steps) == (54, 108)
+    assert callback.window_skip_ratio == 0.5
+
+
+def test_the_evaluation_measure_drives_every_adjustment(monkeypatch):
+    import sb3_lazyact.mappo.evaluation as evaluation_module
+
+    calls = []
+
+    def fake_evaluation(model, env_fn, n_eval_episodes, seed, count_flops):
+        calls.append((n_eval_episodes, seed))
+        return {"inferences": 3, "agent_steps": 10, "skip_ratio": 0.7, "mean_reward": 0.0}
+
+    monkeypatch.setattr(evaluation_module, "evaluate_lazy_mappo", fake_evaluation)
+    model = make_model(
+        env_kwargs=dict(die_agent=None, max_steps=100), target_skip_ratio=0.4, alpha_measure="evaluation", alpha_kp=0.0
+    )
+    model.learn(40)  # 4 rollouts of 10 decisions (max_skip 2: at least 4 primitive steps each)
+    callback = model.lagrangian_callback
+    rollouts = model._n_updates
+    # one evaluation per rollout after a train(), each the adjustment's whole measurement
+    assert len(calls) == callback.n_adjustments == rollouts - 1 >= 1
+    assert callback.last_skip_ratio == 0.7 and model.alpha < 0.0  # above the band: alpha went negative
+    assert all(n == 4 for n, _ in calls) and len({seed for _, seed in calls}) == len(calls)
+
+
 def test_a_file_saved_before_the_constraint_defaults_loads_with_its_own_settings(tmp_path, monkeypatch):
     model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), target_skip_ratio=0.4)
     model.save(str(tmp_path / "new.pt"))

@@ -45,7 +45,10 @@ def check_target_skip_ratio(target_skip_ratio: Any, max_skip: int) -> float:
     return float(target_skip_ratio)
 
 
-SKIP_RATIO_MEASURES = ("sampled", "deployed")
+SKIP_RATIO_MEASURES = ("sampled", "deployed", "evaluation")
+# the measures an algorithm can feed from its own rollouts; "evaluation" needs an algorithm that runs evaluation
+# episodes for the multiplier (LazyMAPPO)
+ROLLOUT_SKIP_RATIO_MEASURES = ("sampled", "deployed")
 
 
 class LagrangianCallback(BaseCallback):
@@ -93,7 +96,9 @@ class LagrangianCallback(BaseCallback):
         (the primitive steps its decisions ran); ``"deployed"``, that of the skip lengths the deployed policy
         (``predict(deterministic=True)``, the policy's ``deterministic_skip`` rule) would have taken at the same
         decision states, read from the algorithm's ``deployed_skips`` (LazyPPO's rollout collection provides them;
-        an algorithm that does not falls back to the sampled ratio)
+        an algorithm that does not falls back to the sampled ratio); ``"evaluation"``, that of whole episodes
+        played by the deployed policy, which the algorithm runs and feeds in with :meth:`record_totals` (the
+        callback itself records nothing then; LazyMAPPO's ``alpha_eval_episodes``)
     :param verbose: Verbosity level
     """
 
@@ -152,6 +157,16 @@ class LagrangianCallback(BaseCallback):
         steps = np.asarray(primitive_steps, dtype=np.int64)
         self.window_decisions += len(steps)
         self.window_steps += int(steps.sum())
+
+    def record_totals(self, decisions: int, primitive_steps: int) -> None:
+        """
+        Count decisions into the current measurement window by their totals (e.g. those of evaluation episodes).
+
+        :param decisions: Number of decisions
+        :param primitive_steps: Primitive steps they executed together
+        """
+        self.window_decisions += int(decisions)
+        self.window_steps += int(primitive_steps)
 
     @property
     def window_skip_ratio(self) -> float:
@@ -255,6 +270,8 @@ class LagrangianCallback(BaseCallback):
         return True
 
     def _on_step(self) -> bool:
+        if self.measure == "evaluation":
+            return True  # the algorithm records its evaluation episodes (record_totals)
         deployed_skips = self.locals.get("deployed_skips")
         if self.measure == "deployed" and deployed_skips is not None:
             # a decision that would skip k states spans k + 1 of them
@@ -412,6 +429,24 @@ class PIDLagrangianCallback(LagrangianCallback):
             self.integral = legacy_integral
 
 
+def check_skip_ratio_measure(measure: Any, allowed_measures: tuple[str, ...] = ROLLOUT_SKIP_RATIO_MEASURES) -> str:
+    """
+    :param measure: The ``alpha_measure`` argument of an algorithm
+    :param allowed_measures: Those the algorithm supports
+    :return: ``measure``
+    :raises ValueError: if it is not one of them (``"evaluation"``: the message names the algorithm that has it)
+    """
+    if measure not in allowed_measures:
+        hint = ""
+        if measure in SKIP_RATIO_MEASURES:
+            hint = (
+                "; 'evaluation' needs an algorithm that plays evaluation episodes for the multiplier (LazyMAPPO); "
+                "'deployed' measures the deployed policy at the training decision states"
+            )
+        raise ValueError(f"alpha_measure must be one of {allowed_measures}, got {measure!r}{hint}")
+    return measure
+
+
 def make_lagrangian_callback(
     target_skip_ratio: float,
     max_skip: int,
@@ -423,6 +458,7 @@ def make_lagrangian_callback(
     per_rollout: bool = False,
     tolerance: float | None = None,
     measure: str = "sampled",
+    allowed_measures: tuple[str, ...] = ROLLOUT_SKIP_RATIO_MEASURES,
 ) -> LagrangianCallback:
     """
     Build the multiplier an algorithm uses from its constructor arguments: a :class:`PIDLagrangianCallback`
@@ -438,9 +474,13 @@ def make_lagrangian_callback(
     :param per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout (see
         :class:`LagrangianCallback`)
     :param tolerance: Width of the band above the target (see :class:`LagrangianCallback`; None: one-sided)
-    :param measure: ``"sampled"`` or ``"deployed"`` skip ratio (see :class:`LagrangianCallback`)
+    :param measure: ``"sampled"``, ``"deployed"`` or ``"evaluation"`` skip ratio (see :class:`LagrangianCallback`)
+    :param allowed_measures: The measures the algorithm supports (``"evaluation"`` only where it runs evaluation
+        episodes for the multiplier)
     :return: The callback
+    :raises ValueError: for a measure the algorithm does not support (``alpha_measure`` in the message)
     """
+    check_skip_ratio_measure(measure, allowed_measures)
     target_skip_ratio = check_target_skip_ratio(target_skip_ratio, max_skip)
     alpha_kp = check_non_negative_float("alpha_kp", alpha_kp, "proportional gain")
     alpha_kd = check_non_negative_float("alpha_kd", alpha_kd, "derivative gain")
@@ -485,4 +525,5 @@ def resolve_lagrangian_callback(
     if not isinstance(lagrangian_callback, LagrangianCallback):
         raise TypeError(f"lagrangian_callback must be a LagrangianCallback, got {type(lagrangian_callback).__name__}")
     check_target_skip_ratio(lagrangian_callback.target_skip_ratio, max_skip)
+    check_skip_ratio_measure(lagrangian_callback.measure, settings.get("allowed_measures", ROLLOUT_SKIP_RATIO_MEASURES))
     return lagrangian_callback

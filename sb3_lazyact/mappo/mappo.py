@@ -21,6 +21,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import explained_variance, safe_mean
 
 from sb3_lazyact.common.lagrangian import (
+    SKIP_RATIO_MEASURES,
     LagrangianCallback,
     PIDLagrangianCallback,
     check_target_skip_ratio,
@@ -261,7 +262,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         whatever the number of gradient steps per rollout (see :class:`sb3_lazyact.LagrangianCallback`)
     :param skip_ratio_tolerance: Width of the band above the target (None: the one-sided constraint of the paper)
     :param alpha_measure: ``"deployed"`` (the skip ratio of the ``deterministic_skip`` rule at the training
-        decision states) or ``"sampled"`` (that of the skip lengths drawn)
+        decision states), ``"sampled"`` (that of the skip lengths drawn) or ``"evaluation"`` (that of
+        ``alpha_eval_episodes`` whole episodes the deployed policy plays in a copy of ``env_fn()`` before each
+        adjustment, as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo` plays them: the states it reaches itself)
+    :param alpha_eval_episodes: Episodes per adjustment with ``alpha_measure="evaluation"`` (seeded from ``seed`` and
+        ``num_timesteps``, so a resumed run plays the same ones)
     :param lagrangian_scale: Units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see :class:`sb3_lazyact.LazyPPO`)
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
@@ -318,6 +323,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         alpha_per_rollout: bool = True,
         skip_ratio_tolerance: float | None = 0.05,
         alpha_measure: str = "deployed",
+        alpha_eval_episodes: int = 4,
         lagrangian_scale: str = "reward",
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
@@ -367,6 +373,12 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             cost_vf_coef,
             max_grad_norm,
         )
+        check_int_at_least("alpha_eval_episodes", alpha_eval_episodes, 1, "evaluation episodes per multiplier adjustment")
+        if alpha_measure == "evaluation" and is_supersuit_vec_env(env_fn):
+            raise ValueError(
+                "alpha_measure='evaluation' plays episodes in a new copy of env_fn(), and env_fn is a SuperSuit "
+                "vectorised env (an instance): pass a function that returns the ParallelEnv instead"
+            )
         if isinstance(policy, str) and policy not in self.policy_aliases:
             raise ValueError(f"policy must be one of {sorted(self.policy_aliases)} or a LazyMAPPOPolicy class, got {policy!r}")
         if not isinstance(policy, str) and not (isinstance(policy, type) and issubclass(policy, LazyMAPPOPolicy)):
@@ -382,7 +394,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             per_rollout=alpha_per_rollout,
             tolerance=skip_ratio_tolerance,
             measure=alpha_measure,
+            allowed_measures=SKIP_RATIO_MEASURES,
         )
+        self.alpha_eval_episodes = alpha_eval_episodes
         self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
         policy_kwargs = default_skip_initialisation(policy_kwargs, target_skip_ratio)
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
@@ -696,8 +710,23 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             start_time=pending.start_time,
         )
         # the multiplier measures the steps the decision ran, or those the deployed policy would have planned there
-        deployed = self.lagrangian_callback.measure == "deployed"
-        self.lagrangian_callback.record([pending.deployed_skip + 1 if deployed else pending.steps])
+        # (with "evaluation" it measures evaluation episodes instead: _measure_deployed_episodes)
+        measure = self.lagrangian_callback.measure
+        if measure != "evaluation":
+            self.lagrangian_callback.record([pending.deployed_skip + 1 if measure == "deployed" else pending.steps])
+
+    def _measure_deployed_episodes(self) -> None:
+        """
+        Play ``alpha_eval_episodes`` episodes with the deployed policy (deterministic, per-agent action queues) in a
+        new copy of ``env_fn()`` and count their decisions into the multiplier's window (``alpha_measure="evaluation"``).
+        """
+        from sb3_lazyact.mappo.evaluation import evaluate_lazy_mappo  # it imports this module
+
+        seed = ((0 if self.seed is None else int(self.seed)) * 1_000_003 + int(self.num_timesteps)) % 2**31
+        result = evaluate_lazy_mappo(self, self.env_fn, n_eval_episodes=self.alpha_eval_episodes, seed=seed, count_flops=False)
+        self.lagrangian_callback.record_totals(result["inferences"], result["agent_steps"])
+        self.logger.record("lazyact/eval_skip_ratio", result["skip_ratio"])
+        self.logger.record("lazyact/eval_ep_rew_mean", result["mean_reward"])
 
     def _decide(self) -> int:
         """
@@ -895,6 +924,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if self._needs_reset:
             self._reset_all()
         self.rollout_buffer.reset()
+        if (
+            self.lagrangian_callback.measure == "evaluation"
+            and self._n_gradient_steps > self.lagrangian_callback.previous_gradient_steps
+        ):
+            self._measure_deployed_episodes()  # the policy trained since the last check: measure the new one
         self.lagrangian_callback.maybe_update(self._n_gradient_steps)
         self.logger.record("lazyact/alpha", self.alpha)
         self.policy.set_training_mode(False)
