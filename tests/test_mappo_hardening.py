@@ -2,6 +2,7 @@
 the critic's skipping fraction, env_fn and load errors, constructor checks."""
 
 import functools
+import itertools
 import math
 from typing import Any
 
@@ -254,7 +255,11 @@ def test_the_evaluation_measure_drives_every_adjustment(monkeypatch):
 
     monkeypatch.setattr(evaluation_module, "evaluate_lazy_mappo", fake_evaluation)
     model = make_model(
-        env_kwargs=dict(die_agent=None, max_steps=100), target_skip_ratio=0.4, alpha_measure="evaluation", alpha_kp=0.0
+        env_kwargs=dict(die_agent=None, max_steps=100),
+        target_skip_ratio=0.4,
+        alpha_measure="evaluation",
+        alpha_eval_episodes=4,
+        alpha_kp=0.0,
     )
     model.learn(40)  # 4 rollouts of 10 decisions (max_skip 2: at least 4 primitive steps each)
     callback = model.lagrangian_callback
@@ -263,6 +268,52 @@ def test_the_evaluation_measure_drives_every_adjustment(monkeypatch):
     assert len(calls) == callback.n_adjustments == rollouts - 1 >= 1
     assert callback.last_skip_ratio == 0.7 and model.alpha < 0.0  # above the band: alpha went negative
     assert all(n == 4 for n, _ in calls) and len({seed for _, seed in calls}) == len(calls)
+
+
+def test_the_default_evaluation_budget_is_a_tenth_of_the_steps_trained(monkeypatch):
+    import sb3_lazyact.mappo.evaluation as evaluation_module
+
+    calls = []
+
+    def fake_evaluation(model, env_fn, n_eval_episodes, seed, count_flops):
+        calls.append((model.num_timesteps, n_eval_episodes))
+        return {
+            "inferences": 3 * n_eval_episodes,
+            "agent_steps": 10 * n_eval_episodes,
+            "skip_ratio": 0.7,
+            "mean_reward": 0.0,
+            "episode_lengths": [5] * n_eval_episodes,
+            "mean_length": 5.0,
+        }
+
+    monkeypatch.setattr(evaluation_module, "evaluate_lazy_mappo", fake_evaluation)
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=100), target_skip_ratio=0.4, alpha_measure="evaluation")
+    assert model.alpha_eval_episodes is None
+    model.learn(200)
+    # the first check plays 1 episode; each later one as many 5-step episodes as 10 % of the steps trained allow
+    assert calls[0][1] == 1
+    budget = 0.1 * calls[0][0] - 5
+    for (previous, _), (timesteps, n_episodes) in itertools.pairwise(calls):
+        budget += 0.1 * (timesteps - previous)
+        assert n_episodes == budget // 5
+        budget -= 5 * n_episodes
+    played = sum(5 * n for _, n in calls)
+    assert abs(played - 0.1 * calls[-1][0]) <= 5 and len(calls) >= 3
+
+
+def test_the_evaluation_budget_is_saved_and_resumed(tmp_path):
+    model = make_model(env_kwargs=dict(die_agent=None, max_steps=12), target_skip_ratio=0.4, alpha_measure="evaluation")
+    model.learn(400)
+    assert model._eval_episode_length == 12.0 and model.lagrangian_callback.n_adjustments >= 2
+    model.save(tmp_path / "model.zip")
+    loaded = LazyMAPPO.load(tmp_path / "model.zip", lambda: TargetMatchEnv(die_agent=None, max_steps=12))
+    state = ("_eval_step_budget", "_eval_budget_timesteps", "_eval_episode_length", "alpha_eval_episodes")
+    assert [getattr(loaded, name) for name in state] == [getattr(model, name) for name in state]
+    assert loaded.lagrangian_callback.measure == "evaluation"
+    # a target of 0 has no constraint: no episode is played for it
+    unconstrained = make_model(env_kwargs=dict(die_agent=None, max_steps=12), alpha_measure="evaluation")
+    unconstrained.learn(60)
+    assert unconstrained._eval_episode_length is None and unconstrained.alpha == 0.0
 
 
 def test_a_file_saved_before_the_constraint_defaults_loads_with_its_own_settings(tmp_path, monkeypatch):

@@ -76,6 +76,9 @@ INHERITED_ARGUMENTS = (
 # LazyMAPPO's default rollout in primitive steps per agent of each env copy: n_steps defaults to it converted to
 # decisions at the target (decisions_per_rollout), as LazyPPO's default n_steps is SB3 PPO's
 MAPPO_N_STEPS = 128
+# alpha_measure="evaluation" with alpha_eval_episodes=None: evaluation episodes are played on a budget of this
+# fraction of the primitive steps trained
+EVAL_STEP_FRACTION = 0.1
 
 # What a LazyMAPPO zip restores besides the constructor arguments and the weights: the counters and statistics
 RESTORED_STATE = (
@@ -88,6 +91,10 @@ RESTORED_STATE = (
     "ep_success_buffer",
     "_episode_num",
     "_current_progress_remaining",
+    # alpha_measure="evaluation": the evaluation budget and the last episode length measured
+    "_eval_step_budget",
+    "_eval_budget_timesteps",
+    "_eval_episode_length",
 )
 
 # The keys of the torch.save dict that LazyMAPPO wrote before it was an SB3 algorithm
@@ -265,8 +272,13 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         decision states), ``"sampled"`` (that of the skip lengths drawn) or ``"evaluation"`` (that of
         ``alpha_eval_episodes`` whole episodes the deployed policy plays in a copy of ``env_fn()`` before each
         adjustment, as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo` plays them: the states it reaches itself)
-    :param alpha_eval_episodes: Episodes per adjustment with ``alpha_measure="evaluation"`` (seeded from ``seed`` and
-        ``num_timesteps``, so a resumed run plays the same ones)
+    :param alpha_eval_episodes: Episodes played before each adjustment with ``alpha_measure="evaluation"``; None
+        (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %) of the primitive steps trained, whatever
+        the episode length: the budget accumulates over rollouts, and the first check after a ``train()`` plays as
+        many whole episodes as it holds (their length estimated by the previous evaluation; 1 episode the first
+        time), so alpha is adjusted once per rollout on short episodes (4 of simple_spread's 25 steps per rollout of
+        8 x 100 steps) and once per several rollouts on long ones. Episodes are seeded from ``seed`` and
+        ``num_timesteps`` (a resumed run plays the same ones)
     :param lagrangian_scale: Units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see :class:`sb3_lazyact.LazyPPO`)
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
@@ -323,7 +335,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         alpha_per_rollout: bool = True,
         skip_ratio_tolerance: float | None = 0.05,
         alpha_measure: str = "deployed",
-        alpha_eval_episodes: int = 4,
+        alpha_eval_episodes: int | None = None,
         lagrangian_scale: str = "reward",
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
@@ -373,7 +385,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             cost_vf_coef,
             max_grad_norm,
         )
-        check_int_at_least("alpha_eval_episodes", alpha_eval_episodes, 1, "evaluation episodes per multiplier adjustment")
+        if alpha_eval_episodes is not None:
+            check_int_at_least("alpha_eval_episodes", alpha_eval_episodes, 1, "evaluation episodes per adjustment, or None")
         if alpha_measure == "evaluation" and is_supersuit_vec_env(env_fn):
             raise ValueError(
                 "alpha_measure='evaluation' plays episodes in a new copy of env_fn(), and env_fn is a SuperSuit "
@@ -397,6 +410,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             allowed_measures=SKIP_RATIO_MEASURES,
         )
         self.alpha_eval_episodes = alpha_eval_episodes
+        # the evaluation budget (primitive steps, EVAL_STEP_FRACTION of those trained) and the episode length the last
+        # evaluation measured (None: none yet)
+        self._eval_step_budget = 0.0
+        self._eval_budget_timesteps = 0
+        self._eval_episode_length: float | None = None
         self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
         policy_kwargs = default_skip_initialisation(policy_kwargs, target_skip_ratio)
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
@@ -717,13 +735,26 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
     def _measure_deployed_episodes(self) -> None:
         """
-        Play ``alpha_eval_episodes`` episodes with the deployed policy (deterministic, per-agent action queues) in a
-        new copy of ``env_fn()`` and count their decisions into the multiplier's window (``alpha_measure="evaluation"``).
+        Play episodes with the deployed policy (deterministic, per-agent action queues) in a new copy of ``env_fn()``
+        and count their decisions into the multiplier's window (``alpha_measure="evaluation"``): ``alpha_eval_episodes``
+        of them, or as many as the evaluation budget holds (see ``alpha_eval_episodes``; none if it holds less than
+        one episode, and then alpha waits for a later rollout).
         """
         from sb3_lazyact.mappo.evaluation import evaluate_lazy_mappo  # it imports this module
 
+        n_episodes = self.alpha_eval_episodes
+        if n_episodes is None:
+            self._eval_step_budget += EVAL_STEP_FRACTION * (self.num_timesteps - self._eval_budget_timesteps)
+            self._eval_budget_timesteps = self.num_timesteps
+            length = self._eval_episode_length
+            n_episodes = 1 if length is None else int(self._eval_step_budget // length)
+            if n_episodes < 1:
+                return
         seed = ((0 if self.seed is None else int(self.seed)) * 1_000_003 + int(self.num_timesteps)) % 2**31
-        result = evaluate_lazy_mappo(self, self.env_fn, n_eval_episodes=self.alpha_eval_episodes, seed=seed, count_flops=False)
+        result = evaluate_lazy_mappo(self, self.env_fn, n_eval_episodes=n_episodes, seed=seed, count_flops=False)
+        if self.alpha_eval_episodes is None:
+            self._eval_step_budget -= float(np.sum(result["episode_lengths"]))
+            self._eval_episode_length = float(result["mean_length"])
         self.lagrangian_callback.record_totals(result["inferences"], result["agent_steps"])
         self.logger.record("lazyact/eval_skip_ratio", result["skip_ratio"])
         self.logger.record("lazyact/eval_ep_rew_mean", result["mean_reward"])
@@ -926,9 +957,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.rollout_buffer.reset()
         if (
             self.lagrangian_callback.measure == "evaluation"
+            and self.target_skip_ratio > 0.0
             and self._n_gradient_steps > self.lagrangian_callback.previous_gradient_steps
         ):
-            self._measure_deployed_episodes()  # the policy trained since the last check: measure the new one
+            # the policy trained since the last check: measure the new one (at target 0 alpha stays 0: nothing to play)
+            self._measure_deployed_episodes()
         self.lagrangian_callback.maybe_update(self._n_gradient_steps)
         self.logger.record("lazyact/alpha", self.alpha)
         self.policy.set_training_mode(False)
