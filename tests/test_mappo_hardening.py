@@ -199,8 +199,10 @@ def test_the_constraint_defaults_are_lazy_ppo_s():
     single = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=2, target_skip_ratio=0.4, n_steps=8, batch_size=8)
     mine, theirs = model.lagrangian_callback, single.lagrangian_callback
     assert type(mine) is type(theirs) is PIDLagrangianCallback
-    for name in ("alpha_lr", "kp", "kd", "update_interval", "per_rollout", "tolerance", "measure"):
+    for name in ("alpha_lr", "kp", "kd", "update_interval", "per_rollout", "tolerance"):
         assert getattr(mine, name) == getattr(theirs, name), name
+    # the ratio measured: LazyMAPPO plays evaluation episodes (its agents' deterministic states differ more)
+    assert (mine.measure, theirs.measure) == ("evaluation", "deployed")
     assert model.lagrangian_scale == single.lagrangian_scale == "reward"
     assert model.policy.deterministic_skip == single.policy.deterministic_skip == "mean"
     # the skip head starts at the maximum-entropy pi_k whose skip ratio is the target

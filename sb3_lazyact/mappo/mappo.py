@@ -209,8 +209,12 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     masked actions get zero probability in the action head. The Lagrange multiplier
     alpha follows LazyPPO's rule (:class:`sb3_lazyact.LagrangianCallback`, the same defaults): a PI controller
     (``alpha_kp``, integral gain ``alpha_lr``) adjusted once per ``alpha_update_interval`` gradient steps in steps
-    scaled per rollout, on the skip ratio the deployed policy would have at the training decision states, holding
-    it in the band ``[eps, eps + skip_ratio_tolerance]``; alpha weighs the cost in standard deviations of the
+    scaled per rollout, holding the skip ratio in the band ``[eps, eps + skip_ratio_tolerance]``. Unlike LazyPPO's,
+    the ratio it acts on is that of whole episodes played by the deployed (deterministic) policy
+    (``alpha_measure="evaluation"``, on a budget of 10 % of the steps trained): measured at the training decision
+    states (LazyPPO's ``"deployed"``), the deterministic policy of a fine-tuned MAPPO on simple_spread skipped 0.303
+    of its own states for a target of 0.4 while the multiplier saw it above the band, because the sampled and the
+    deterministic agents reach different states; alpha weighs the cost in standard deviations of the
     reward advantage (``lagrangian_scale="reward"``). The skip head starts as LazyPPO's does
     (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target).
     ``max_skip=0`` is plain MAPPO with the same code.
@@ -268,10 +272,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param alpha_per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout
         whatever the number of gradient steps per rollout (see :class:`sb3_lazyact.LagrangianCallback`)
     :param skip_ratio_tolerance: Width of the band above the target (None: the one-sided constraint of the paper)
-    :param alpha_measure: ``"deployed"`` (the skip ratio of the ``deterministic_skip`` rule at the training
-        decision states), ``"sampled"`` (that of the skip lengths drawn) or ``"evaluation"`` (that of
-        ``alpha_eval_episodes`` whole episodes the deployed policy plays in a copy of ``env_fn()`` before each
-        adjustment, as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo` plays them: the states it reaches itself)
+    :param alpha_measure: ``"evaluation"`` (default: the skip ratio of whole episodes the deployed policy plays in a
+        copy of ``env_fn()`` before each adjustment, as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo` plays them, in
+        the states it reaches itself), ``"deployed"`` (that of the ``deterministic_skip`` rule at the training
+        decision states, LazyPPO's default) or ``"sampled"`` (that of the skip lengths drawn)
     :param alpha_eval_episodes: Episodes played before each adjustment with ``alpha_measure="evaluation"``; None
         (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %) of the primitive steps trained, whatever
         the episode length: the budget accumulates over rollouts, and the first check after a ``train()`` plays as
@@ -334,7 +338,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         alpha_kd: float = 0.0,
         alpha_per_rollout: bool = True,
         skip_ratio_tolerance: float | None = 0.05,
-        alpha_measure: str = "deployed",
+        alpha_measure: str = "evaluation",
         alpha_eval_episodes: int | None = None,
         lagrangian_scale: str = "reward",
         learning_rate: float | Schedule = 5e-4,
