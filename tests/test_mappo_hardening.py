@@ -94,6 +94,8 @@ def trained_model(**kwargs: Any) -> LazyMAPPO:
         # the paper's rule, whose interval bookkeeping the load tests check (per rollout, a rollout of fewer
         # gradient steps than the interval is adjusted once)
         alpha_per_rollout=False,
+        # and the training decisions in its window
+        alpha_measure="sampled",
     )
     params.update(kwargs)
     model = make_model(**params)

@@ -44,6 +44,9 @@ def constrained_model(**kwargs) -> LazyMAPPO:
         target_skip_ratio=0.6,
         alpha_lr=1.0,
         alpha_update_interval=1,
+        # the default measure, with one evaluation episode before every adjustment (the default budget, 10 % of the
+        # steps trained, would play one every few of these short rollouts)
+        alpha_eval_episodes=1,
     )
     params.update(kwargs)
     model = make_model(**params)

@@ -150,6 +150,11 @@ def test_supersuit_vec_env_loses_truncation_and_lazy_mappo_takes_it_apart():
         assert data["rewards"][row] == pytest.approx(reward + GAMMA * 5.0, rel=1e-5)
     # the gymnasium base class works the same way
     assert LazyMAPPO("MlpPolicy", supersuit_vec_env(2, base_class="gymnasium"), **TRAIN).env.n_envs == 2
+    # no new copy of an instance can be made to play evaluation episodes in: the multiplier measures the deployed
+    # skip lengths at the training decision states, and asking for evaluation episodes says what to pass
+    assert model.lagrangian_callback.measure == "deployed"
+    with pytest.raises(ValueError, match=r"alpha_measure='evaluation'.*SuperSuit vectorised env.*function"):
+        LazyMAPPO("MlpPolicy", supersuit_vec_env(2), n_envs=2, alpha_measure="evaluation")
 
 
 def test_supersuit_vec_envs_that_cannot_be_taken_apart_are_refused_with_what_to_pass():

@@ -272,10 +272,12 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param alpha_per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout
         whatever the number of gradient steps per rollout (see :class:`sb3_lazyact.LagrangianCallback`)
     :param skip_ratio_tolerance: Width of the band above the target (None: the one-sided constraint of the paper)
-    :param alpha_measure: ``"evaluation"`` (default: the skip ratio of whole episodes the deployed policy plays in a
-        copy of ``env_fn()`` before each adjustment, as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo` plays them, in
-        the states it reaches itself), ``"deployed"`` (that of the ``deterministic_skip`` rule at the training
-        decision states, LazyPPO's default) or ``"sampled"`` (that of the skip lengths drawn)
+    :param alpha_measure: ``"evaluation"`` (the skip ratio of whole episodes the deployed policy plays in a copy of
+        ``env_fn()`` before each adjustment, as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo` plays them, in the
+        states it reaches itself), ``"deployed"`` (that of the ``deterministic_skip`` rule at the training decision
+        states, LazyPPO's default) or ``"sampled"`` (that of the skip lengths drawn). None (default):
+        ``"evaluation"``, or ``"deployed"`` where ``env_fn`` is a SuperSuit vectorised env (an instance, of which no
+        new copy can be made)
     :param alpha_eval_episodes: Episodes played before each adjustment with ``alpha_measure="evaluation"``; None
         (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %) of the primitive steps trained, whatever
         the episode length: the budget accumulates over rollouts, and the first check after a ``train()`` plays as
@@ -338,7 +340,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         alpha_kd: float = 0.0,
         alpha_per_rollout: bool = True,
         skip_ratio_tolerance: float | None = 0.05,
-        alpha_measure: str = "evaluation",
+        alpha_measure: str | None = None,
         alpha_eval_episodes: int | None = None,
         lagrangian_scale: str = "reward",
         learning_rate: float | Schedule = 5e-4,
@@ -391,6 +393,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         )
         if alpha_eval_episodes is not None:
             check_int_at_least("alpha_eval_episodes", alpha_eval_episodes, 1, "evaluation episodes per adjustment, or None")
+        if alpha_measure is None:
+            alpha_measure = "deployed" if is_supersuit_vec_env(env_fn) else "evaluation"
         if alpha_measure == "evaluation" and is_supersuit_vec_env(env_fn):
             raise ValueError(
                 "alpha_measure='evaluation' plays episodes in a new copy of env_fn(), and env_fn is a SuperSuit "
