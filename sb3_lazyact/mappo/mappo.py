@@ -282,8 +282,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %) of the primitive steps trained, whatever
         the episode length: the budget accumulates over rollouts, and the first check after a ``train()`` plays as
         many whole episodes as it holds (their length estimated by the previous evaluation; 1 episode the first
-        time), so alpha is adjusted once per rollout on short episodes (4 of simple_spread's 25 steps per rollout of
-        8 x 100 steps) and once per several rollouts on long ones. Episodes are seeded from ``seed`` and
+        time), so alpha is adjusted once per rollout on short episodes (3.2 of simple_spread's 25-step episodes per rollout
+        of 8 x 100 steps, on average) and once per several rollouts on long ones. Episodes are seeded from ``seed`` and
         ``num_timesteps`` (a resumed run plays the same ones)
     :param lagrangian_scale: Units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see :class:`sb3_lazyact.LazyPPO`)
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
