@@ -303,6 +303,10 @@ def test_the_default_evaluation_budget_is_a_tenth_of_the_steps_trained(monkeypat
         budget -= 5 * n_episodes
     played = sum(5 * n for _, n in calls)
     assert abs(played - 0.1 * calls[-1][0]) <= 5 and len(calls) >= 3
+    # a second learn() restarts num_timesteps: its steps fill the budget, they do not drain it
+    calls.clear()
+    model.learn(200)
+    assert sum(5 * n for _, n in calls) >= 0.1 * 200 - 10
 
 
 def test_the_evaluation_budget_is_saved_and_resumed(tmp_path):

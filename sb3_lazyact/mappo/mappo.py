@@ -752,7 +752,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
         n_episodes = self.alpha_eval_episodes
         if n_episodes is None:
-            self._eval_step_budget += EVAL_STEP_FRACTION * (self.num_timesteps - self._eval_budget_timesteps)
+            # steps trained since the last check (learn(reset_num_timesteps=True) restarts the count at 0)
+            trained = self.num_timesteps - self._eval_budget_timesteps
+            if trained < 0:
+                trained = self.num_timesteps
+            self._eval_step_budget += EVAL_STEP_FRACTION * trained
             self._eval_budget_timesteps = self.num_timesteps
             length = self._eval_episode_length
             n_episodes = 1 if length is None else int(self._eval_step_budget // length)
