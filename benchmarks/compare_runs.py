@@ -10,12 +10,18 @@ the largest per-seed difference, which is 0 where a seed trained the same model 
 
     python -m benchmarks.compare_runs benchmarks/results/suite_quick.json benchmarks/results/suite_quick_rerun.json
 
+A ``benchmarks.mappo_benchmark`` result (``mappo_spread3.json``) is read as one multi-agent group, its number of
+agents and budget taken from the command that wrote it; two such runs must share both:
+
+    python -m benchmarks.compare_runs benchmarks/results/mappo_spread5.json benchmarks/results/mappo_spread5_eval_measure.json
+
 Writes ``results/<name>.md`` and ``.json`` (default name: ``<first>_reproducibility``).
 """
 
 import argparse
 import json
 import math
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -26,13 +32,38 @@ from benchmarks.common import per_step_ratio, write_results
 NOISE_FACTOR = 2.0  # a difference of at most this many standard errors is within seed noise
 
 
+def mappo_benchmark_settings(raw: dict[str, Any]) -> tuple[int, int]:
+    """
+    :param raw: A ``benchmarks.mappo_benchmark`` JSON
+    :return: Its number of agents and its primitive-step budget per model, read from the command that wrote it
+    """
+    from benchmarks.mappo_benchmark import build_parser
+
+    words = shlex.split(raw["command"])
+    arguments = words[words.index("benchmarks.mappo_benchmark") + 1 :]
+    args = build_parser().parse_args(arguments)
+    return int(args.agents), int(args.timesteps)
+
+
+def multi_agent_groups(raw: dict[str, Any]) -> list[dict[str, Any]]:
+    """
+    :param raw: A suite JSON or a ``benchmarks.mappo_benchmark`` JSON
+    :return: Its multi-agent groups (``agents`` and ``rows``): a mappo_benchmark run is one group
+    """
+    if "multi_agent" in raw:
+        return raw["multi_agent"]
+    if "rows" in raw:
+        return [dict(agents=mappo_benchmark_settings(raw)[0], rows=raw["rows"])]
+    return []
+
+
 def cells(raw: dict[str, Any]) -> dict[tuple[str, str, str], dict[int, float]]:
     """
-    :param raw: A suite JSON
+    :param raw: A suite JSON or a ``benchmarks.mappo_benchmark`` JSON
     :return: Per (setting, model, metric), the value of each seed
     """
     found: dict[tuple[str, str, str], dict[int, float]] = {}
-    for result in raw["single_agent"]:
+    for result in raw.get("single_agent", []):
         baseline = next(row for row in result["rows"] if row["model"] == "PPO (P+F)")
         for row in result["rows"]:
             for metric, key in (("score", "mean_reward"), ("skip ratio", "skip_ratio")):
@@ -43,7 +74,7 @@ def cells(raw: dict[str, Any]) -> dict[tuple[str, str, str], dict[int, float]]:
                 found.setdefault((row["task"], row["model"], "time ratio"), {})[row["seed"]] = float(time_ratio)
         for model, ratio in result["throughput"].items():
             found.setdefault((result["task"], model, "training throughput"), {})[result["seed"]] = float(ratio)
-    for group in raw["multi_agent"]:
+    for group in multi_agent_groups(raw):
         setting = f"simple_spread N={group['agents']}"
         for row in group["rows"]:
             model = row["model"] if row["model"] == "MAPPO" else f"{row['model']} {row['target']}"
@@ -119,14 +150,21 @@ def markdown(records: list[dict[str, Any]], path_a: Path, path_b: Path) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("first", type=Path, help="run A: a suite JSON")
-    parser.add_argument("second", type=Path, help="run B: a suite JSON of the same profile")
+    parser.add_argument("first", type=Path, help="run A: a suite JSON or a mappo_benchmark JSON")
+    parser.add_argument("second", type=Path, help="run B: a JSON of the same kind and profile")
     parser.add_argument("--name", default=None, help="base name of the result files")
     args = parser.parse_args()
     first, second = json.loads(args.first.read_text()), json.loads(args.second.read_text())
     for key in ("profile", "seeds", "budgets"):
         if first.get(key) != second.get(key):
             raise SystemExit(f"the runs differ in {key!r}: {first.get(key)!r} against {second.get(key)!r}")
+    if ("rows" in first) != ("rows" in second):
+        raise SystemExit("one run is a suite JSON and the other a benchmarks.mappo_benchmark JSON")
+    if "rows" in first and mappo_benchmark_settings(first) != mappo_benchmark_settings(second):
+        raise SystemExit(
+            f"the mappo_benchmark runs differ in (agents, timesteps): {mappo_benchmark_settings(first)} against "
+            f"{mappo_benchmark_settings(second)}"
+        )
     records = compare(first, second)
     text = markdown(records, args.first, args.second)
     print(text)

@@ -192,7 +192,8 @@ def plot_curves(curves: dict[str, list[list[dict[str, float]]]], path: Any, titl
     plt.close(figure)
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """:return: The command line's parser (``benchmarks.compare_runs`` reads a result's settings from its command)"""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--agents", type=int, default=3, help="N of simple_spread_v3")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -202,7 +203,11 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=1, help="seeds trained in parallel processes")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override hyperparameters (Python literals)")
     parser.add_argument("--name", default=None, help="base name of the result files (default mappo_spread<N>)")
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
     name = args.name or f"mappo_spread{args.agents}"
     jobs = [

@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks.compare_runs import compare
+from benchmarks.compare_runs import compare, mappo_benchmark_settings
 
 
 def suite_json(scores: list[float], skip_ratios: list[float], spread_returns: list[float]) -> dict:
@@ -67,6 +67,34 @@ def test_a_change_where_seeds_agree_is_outside_noise():
     cells = by_cell(compare(first, second))
     assert not cells[("CartPole-v1", "LazyPPO 0.8", "score")]["within_noise"]
     assert cells[("CartPole-v1", "LazyPPO 0.8", "skip ratio")]["within_noise"]
+
+
+def mappo_json(command: str, returns: list[float]) -> dict:
+    """:return: A minimal ``benchmarks.mappo_benchmark`` JSON: a MAPPO row and a fine-tuned row per seed"""
+    rows = []
+    for seed, value in enumerate(returns):
+        rows.append(dict(model="MAPPO", target=0.0, seed=seed, det_return=-55.0 - seed, det_skip_ratio=0.0))
+        rows.append(dict(model="LazyMAPPO fine-tuned", target=0.4, seed=seed, det_return=value, det_skip_ratio=0.42))
+    return dict(command=command, rows=rows)
+
+
+def test_mappo_benchmark_results_compare_as_one_group_named_by_their_command():
+    command = "python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --timesteps 250000 --jobs 2 --name x"
+    assert mappo_benchmark_settings(mappo_json(command, [])) == (5, 250_000)
+    # the defaults of the parser apply where the command does not say
+    assert mappo_benchmark_settings(mappo_json("python -m benchmarks.mappo_benchmark --jobs 3", [])) == (3, 400_000)
+    first = mappo_json(command, [-60.0, -58.0])
+    second = mappo_json(command, [-60.0, -48.0])
+    cells = by_cell(compare(first, second))
+    assert set(cells) == {
+        ("simple_spread N=5", model, metric)
+        for model in ("MAPPO", "LazyMAPPO fine-tuned 0.4")
+        for metric in ("score", "skip ratio")
+    }
+    fine_tuned = cells[("simple_spread N=5", "LazyMAPPO fine-tuned 0.4", "score")]
+    assert fine_tuned["difference"] == pytest.approx(5.0)
+    assert fine_tuned["max_seed_difference"] == pytest.approx(10.0)
+    assert cells[("simple_spread N=5", "MAPPO", "score")]["max_seed_difference"] == 0.0
 
 
 def test_fixed_repeat_holds_the_action_and_counts_primitive_steps():
