@@ -160,11 +160,10 @@ def main() -> None:
             raise SystemExit(f"the runs differ in {key!r}: {first.get(key)!r} against {second.get(key)!r}")
     if ("rows" in first) != ("rows" in second):
         raise SystemExit("one run is a suite JSON and the other a benchmarks.mappo_benchmark JSON")
-    if "rows" in first and mappo_benchmark_settings(first) != mappo_benchmark_settings(second):
-        raise SystemExit(
-            f"the mappo_benchmark runs differ in (agents, timesteps): {mappo_benchmark_settings(first)} against "
-            f"{mappo_benchmark_settings(second)}"
-        )
+    if "rows" in first:
+        settings_a, settings_b = mappo_benchmark_settings(first), mappo_benchmark_settings(second)
+        if settings_a != settings_b:
+            raise SystemExit(f"the mappo_benchmark runs differ in (agents, timesteps): {settings_a} against {settings_b}")
     records = compare(first, second)
     text = markdown(records, args.first, args.second)
     print(text)
