@@ -238,7 +238,8 @@ def test_deployed_measure_reads_the_deployed_skip_lengths():
     sampled.locals = callback.locals
     sampled._on_step()
     assert (sampled.window_decisions, sampled.window_steps) == (2, 2)
-    with pytest.raises(ValueError, match=r"alpha_measure must be one of \('sampled', 'deployed', 'evaluation'\), got 'mode'"):
+    measures = r"\('sampled', 'deployed', 'evaluation', 'calibrated'\)"
+    with pytest.raises(ValueError, match=rf"alpha_measure must be one of {measures}, got 'mode'"):
         LagrangianCallback(target_skip_ratio=0.5, measure="mode")
     # "evaluation" needs an algorithm that plays evaluation episodes for the multiplier: LazyPPO refuses it
     with pytest.raises(ValueError, match=r"one of \('sampled', 'deployed'\), got 'evaluation'.*LazyMAPPO"):
@@ -265,3 +266,49 @@ def test_deployed_measure_reads_the_deployed_skip_lengths():
         model.learn(32)
         callback = model.lagrangian_callback
         assert callback.window_decisions > 0 and callback.window_steps == steps_per_decision * callback.window_decisions
+
+
+def test_calibrated_measure_adds_the_running_offset_of_the_evaluations_to_the_deployed_window():
+    from sb3_lazyact.common.lagrangian import OFFSET_EMA_WEIGHT
+
+    callback = LagrangianCallback(target_skip_ratio=0.4, alpha_lr=1.0, measure="calibrated")
+    callback.locals = {"deployed_skips": np.array([1, 1]), "infos": [{"lazyact": {"steps": 1}}, {"lazyact": {"steps": 1}}]}
+    # before any evaluation: the deployed ratio of the window alone (an empty window measures no offset)
+    callback.record_evaluation(decisions=1, primitive_steps=10)
+    assert callback.measure_offset is None and callback.n_offset_measurements == 0
+    callback._on_step()
+    assert (callback.window_decisions, callback.window_steps) == (2, 4)  # deployed k = 1: SR 0.5
+    assert callback.measured_skip_ratio == 0.5
+    # evaluation episodes that skip 0.3 of their states: offset -0.2, and the adjustment acts on 0.5 - 0.2
+    callback.record_evaluation(decisions=7, primitive_steps=10)
+    assert callback.measure_offset == pytest.approx(-0.2)
+    assert (callback.window_decisions, callback.window_steps) == (2, 4)  # the evaluation is not counted in
+    assert callback.maybe_update(100)
+    assert callback.last_skip_ratio == pytest.approx(0.3) and callback.alpha == pytest.approx(0.1)
+    # the next evaluations: equal weights for the first ten, then an exponential moving average
+    offsets, expected = [-0.2], -0.2
+    for n in range(2, 15):
+        callback._on_step()
+        callback.record_evaluation(decisions=5, primitive_steps=10)  # SR 0.5 against the window's 0.5: sample 0
+        offsets.append(0.0)
+        expected = np.mean(offsets) if n <= 1 / OFFSET_EMA_WEIGHT else expected * (1 - OFFSET_EMA_WEIGHT)
+        assert callback.measure_offset == pytest.approx(expected), n
+        callback.maybe_update(100 * n)
+    assert callback.n_offset_measurements == 14
+    # clipped to [0, 1]
+    callback.measure_offset = -0.9
+    callback._on_step()
+    assert callback.measured_skip_ratio == 0.0
+    # the other measures ignore evaluations, "evaluation" counts them into its window
+    deployed = LagrangianCallback(target_skip_ratio=0.4, measure="deployed")
+    deployed.record([2])
+    deployed.record_evaluation(decisions=7, primitive_steps=10)
+    assert (deployed.window_decisions, deployed.window_steps, deployed.measure_offset) == (1, 2, None)
+    evaluation = LagrangianCallback(target_skip_ratio=0.4, measure="evaluation")
+    evaluation.record_evaluation(decisions=7, primitive_steps=10)
+    assert (evaluation.window_decisions, evaluation.window_steps, evaluation.measure_offset) == (7, 10, None)
+    # a multiplier saved before the calibrated measure existed loads without an offset
+    state = {k: v for k, v in callback.__getstate__().items() if k not in ("measure_offset", "n_offset_measurements")}
+    old = LagrangianCallback(target_skip_ratio=0.4)
+    old.__setstate__(state)
+    assert (old.measure_offset, old.n_offset_measurements) == (None, 0)

@@ -203,8 +203,9 @@ def test_the_constraint_defaults_are_lazy_ppo_s():
     assert type(mine) is type(theirs) is PIDLagrangianCallback
     for name in ("alpha_lr", "kp", "kd", "update_interval", "per_rollout", "tolerance"):
         assert getattr(mine, name) == getattr(theirs, name), name
-    # the ratio measured: LazyMAPPO plays evaluation episodes (its agents' deterministic states differ more)
-    assert (mine.measure, theirs.measure) == ("evaluation", "deployed")
+    # the ratio measured: LazyMAPPO calibrates LazyPPO's with evaluation episodes (its agents' deterministic states
+    # differ more)
+    assert (mine.measure, theirs.measure) == ("calibrated", "deployed")
     assert model.lagrangian_scale == single.lagrangian_scale == "reward"
     assert model.policy.deterministic_skip == single.policy.deterministic_skip == "mean"
     # the skip head starts at the maximum-entropy pi_k whose skip ratio is the target
@@ -272,6 +273,40 @@ def test_the_evaluation_measure_drives_every_adjustment(monkeypatch):
     assert len(calls) == callback.n_adjustments == rollouts - 1 >= 1
     assert callback.last_skip_ratio == 0.7 and model.alpha < 0.0  # above the band: alpha went negative
     assert all(n == 4 for n, _ in calls) and len({seed for _, seed in calls}) == len(calls)
+
+
+def test_the_calibrated_measure_corrects_the_training_states_deployed_ratio_by_the_evaluations(monkeypatch, tmp_path):
+    import sb3_lazyact.mappo.evaluation as evaluation_module
+
+    calls = []
+
+    def fake_evaluation(model, env_fn, n_eval_episodes, seed, count_flops):
+        calls.append(n_eval_episodes)
+        # deployed episodes skip 0.2 of their states
+        return dict(inferences=8, agent_steps=10, skip_ratio=0.2, mean_reward=0.0, episode_lengths=[10], mean_length=10.0)
+
+    monkeypatch.setattr(evaluation_module, "evaluate_lazy_mappo", fake_evaluation)
+    model = make_model(
+        env_kwargs=dict(die_agent=None, max_steps=100), target_skip_ratio=0.4, alpha_eval_episodes=1, alpha_kp=0.0
+    )
+    callback = model.lagrangian_callback
+    assert callback.measure == "calibrated"
+    # pi_k = (0.6, 0, 0.4): the samples skip 0 or 2 states, the deployed rule ("mean") always 1 (SR 0.5)
+    with th.no_grad():
+        model.policy.skip_net.weight.zero_()
+        model.policy.skip_net.bias.copy_(th.log(th.tensor([0.6, 1e-9, 0.4])))
+    model.collect_rollouts()  # the rollout's decisions count with their deployed skip length
+    assert callback.window_decisions > 0 and callback.window_steps == 2 * callback.window_decisions
+    model._n_gradient_steps += 1  # as after a train(): the next rollout evaluates the policy, then adjusts alpha
+    model.collect_rollouts()
+    assert calls == [1]
+    assert callback.measure_offset == pytest.approx(0.2 - 0.5)
+    assert callback.last_skip_ratio == pytest.approx(0.2) and model.alpha > 0.0  # below the target: alpha rises
+    model.save(tmp_path / "model.zip")
+    loaded = LazyMAPPO.load(tmp_path / "model.zip", env_fn)
+    restored = loaded.lagrangian_callback
+    saved = (restored.measure, restored.measure_offset, restored.n_offset_measurements)
+    assert saved == ("calibrated", callback.measure_offset, 1)
 
 
 def test_the_default_evaluation_budget_is_a_tenth_of_the_steps_trained(monkeypatch):

@@ -45,10 +45,14 @@ def check_target_skip_ratio(target_skip_ratio: Any, max_skip: int) -> float:
     return float(target_skip_ratio)
 
 
-SKIP_RATIO_MEASURES = ("sampled", "deployed", "evaluation")
-# the measures an algorithm can feed from its own rollouts; "evaluation" needs an algorithm that runs evaluation
-# episodes for the multiplier (LazyMAPPO)
+SKIP_RATIO_MEASURES = ("sampled", "deployed", "evaluation", "calibrated")
+# the measures an algorithm can feed from its own rollouts; "evaluation" and "calibrated" need an algorithm that runs
+# evaluation episodes for the multiplier (LazyMAPPO)
 ROLLOUT_SKIP_RATIO_MEASURES = ("sampled", "deployed")
+EVALUATION_SKIP_RATIO_MEASURES = ("evaluation", "calibrated")
+# measure="calibrated": the weight of the newest evaluation in the running offset (an exponential moving average over
+# about the last 1 / OFFSET_EMA_WEIGHT evaluations; the first ones are averaged with equal weights)
+OFFSET_EMA_WEIGHT = 0.1
 
 
 class LagrangianCallback(BaseCallback):
@@ -97,8 +101,17 @@ class LagrangianCallback(BaseCallback):
         (``predict(deterministic=True)``, the policy's ``deterministic_skip`` rule) would have taken at the same
         decision states, read from the algorithm's ``deployed_skips`` (LazyPPO's rollout collection provides them;
         an algorithm that does not falls back to the sampled ratio); ``"evaluation"``, that of whole episodes
-        played by the deployed policy, which the algorithm runs and feeds in with :meth:`record_totals` (the
-        callback itself records nothing then; LazyMAPPO's ``alpha_eval_episodes``)
+        played by the deployed policy, which the algorithm runs and feeds in with :meth:`record_evaluation` (the
+        callback itself records nothing then; LazyMAPPO's ``alpha_eval_episodes``); ``"calibrated"``, the
+        ``"deployed"`` ratio of the decisions since the previous adjustment plus the running offset between the
+        two: each evaluation (:meth:`record_evaluation`) measures ``offset = SR_evaluation - SR_deployed`` against
+        the window it closes, and the offset is their exponential moving average (weight ``OFFSET_EMA_WEIGHT``
+        = 0.1 per evaluation, ``1 / n`` for the first n < 10). The deployed ratio at the training states is
+        measured over thousands of decisions per rollout but is biased where the deployed policy reaches other
+        states than the training one; a few evaluation episodes measure the deployed policy in its own states but
+        swing by +-0.1 from one adjustment to the next (measured on simple_spread: 3 episodes per adjustment, 0.11
+        to 0.37 around a target of 0.2, and alpha never settled). The bias changes slowly, so averaging it over
+        many evaluations keeps the evaluation's answer with the rollout's noise
     :param verbose: Verbosity level
     """
 
@@ -147,6 +160,10 @@ class LagrangianCallback(BaseCallback):
         self.window_steps = 0
         # Skip ratio used by the last adjustment
         self.last_skip_ratio = float("nan")
+        # measure="calibrated": the running offset SR_evaluation - SR_deployed (None before the first evaluation) and
+        # the number of evaluations it averages
+        self.measure_offset: float | None = None
+        self.n_offset_measurements = 0
 
     def record(self, primitive_steps: np.ndarray | list[int]) -> None:
         """
@@ -168,12 +185,46 @@ class LagrangianCallback(BaseCallback):
         self.window_decisions += int(decisions)
         self.window_steps += int(primitive_steps)
 
+    def record_evaluation(self, decisions: int, primitive_steps: int) -> None:
+        """
+        Feed in the decisions of evaluation episodes played by the deployed policy. With ``measure="evaluation"``
+        they are counted into the window (:meth:`record_totals`); with ``"calibrated"`` they update the running
+        offset between their skip ratio and the window's (see ``measure``; nothing if either is empty); with the
+        other measures they are ignored.
+
+        :param decisions: Number of decisions (inferences) of the episodes
+        :param primitive_steps: Primitive (agent-)steps they executed together
+        """
+        if self.measure == "evaluation":
+            self.record_totals(decisions, primitive_steps)
+            return
+        if self.measure != "calibrated" or primitive_steps <= 0 or self.window_steps == 0:
+            return
+        sample = (primitive_steps - decisions) / primitive_steps - self.window_skip_ratio
+        self.n_offset_measurements += 1
+        if self.measure_offset is None:
+            self.measure_offset = float(sample)
+        else:
+            weight = max(OFFSET_EMA_WEIGHT, 1.0 / self.n_offset_measurements)
+            self.measure_offset += weight * (float(sample) - self.measure_offset)
+
     @property
     def window_skip_ratio(self) -> float:
         """Skip ratio of the decisions since the previous adjustment."""
         if self.window_steps == 0:
             return 0.0
         return (self.window_steps - self.window_decisions) / self.window_steps
+
+    @property
+    def measured_skip_ratio(self) -> float:
+        """
+        SR, the skip ratio the next adjustment acts on: that of the window, plus the running offset with
+        ``measure="calibrated"`` (once an evaluation measured it), clipped to ``[0, 1]``.
+        """
+        ratio = self.window_skip_ratio
+        if self.measure == "calibrated" and self.measure_offset is not None:
+            ratio = min(1.0, max(0.0, ratio + self.measure_offset))
+        return ratio
 
     @property
     def alpha(self) -> float:
@@ -256,7 +307,7 @@ class LagrangianCallback(BaseCallback):
             due, scale = 1, 1.0
         if due <= 0 or self.window_steps == 0:
             return False
-        measured = self.window_skip_ratio
+        measured = self.measured_skip_ratio
         for _ in range(due):
             self.update_alpha(measured, scale)
         self.n_adjustments += due
@@ -271,9 +322,9 @@ class LagrangianCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.measure == "evaluation":
-            return True  # the algorithm records its evaluation episodes (record_totals)
+            return True  # the algorithm records its evaluation episodes (record_evaluation)
         deployed_skips = self.locals.get("deployed_skips")
-        if self.measure == "deployed" and deployed_skips is not None:
+        if self.measure in ("deployed", "calibrated") and deployed_skips is not None:
             # a decision that would skip k states spans k + 1 of them
             self.record(np.asarray(deployed_skips, dtype=np.int64).reshape(-1) + 1)
             return True
@@ -302,6 +353,8 @@ class LagrangianCallback(BaseCallback):
                 "rollout_gradient_steps": 0,
                 "tolerance": None,
                 "measure": "sampled",
+                "measure_offset": None,
+                "n_offset_measurements": 0,
             }
         )
         state = dict(state)
@@ -335,7 +388,7 @@ class PIDLagrangianCallback(LagrangianCallback):
     :param initial_alpha: Starting value of the integral term (and so of alpha)
     :param per_rollout: Scale the integral gain as :class:`LagrangianCallback` scales ``alpha_lr``
     :param tolerance: Hold the skip ratio in ``[eps, eps + tolerance]`` (see :class:`LagrangianCallback`)
-    :param measure: ``"sampled"`` or ``"deployed"`` skip ratio (see :class:`LagrangianCallback`)
+    :param measure: Which skip ratio the error is taken on (see :class:`LagrangianCallback`)
     :param verbose: Verbosity level
     """
 
@@ -440,7 +493,8 @@ def check_skip_ratio_measure(measure: Any, allowed_measures: tuple[str, ...] = R
         hint = ""
         if measure in SKIP_RATIO_MEASURES:
             hint = (
-                "; 'evaluation' needs an algorithm that plays evaluation episodes for the multiplier (LazyMAPPO); "
+                "; 'evaluation' and 'calibrated' need an algorithm that plays evaluation episodes for the multiplier "
+                "(LazyMAPPO); "
                 "'deployed' measures the deployed policy at the training decision states"
             )
         raise ValueError(f"alpha_measure must be one of {allowed_measures}, got {measure!r}{hint}")
@@ -474,9 +528,10 @@ def make_lagrangian_callback(
     :param per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout (see
         :class:`LagrangianCallback`)
     :param tolerance: Width of the band above the target (see :class:`LagrangianCallback`; None: one-sided)
-    :param measure: ``"sampled"``, ``"deployed"`` or ``"evaluation"`` skip ratio (see :class:`LagrangianCallback`)
-    :param allowed_measures: The measures the algorithm supports (``"evaluation"`` only where it runs evaluation
-        episodes for the multiplier)
+    :param measure: ``"sampled"``, ``"deployed"``, ``"evaluation"`` or ``"calibrated"`` skip ratio (see
+        :class:`LagrangianCallback`)
+    :param allowed_measures: The measures the algorithm supports (``"evaluation"`` and ``"calibrated"`` only where it
+        runs evaluation episodes for the multiplier)
     :return: The callback
     :raises ValueError: for a measure the algorithm does not support (``alpha_measure`` in the message)
     """

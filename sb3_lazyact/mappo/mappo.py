@@ -21,6 +21,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import explained_variance, safe_mean
 
 from sb3_lazyact.common.lagrangian import (
+    EVALUATION_SKIP_RATIO_MEASURES,
     SKIP_RATIO_MEASURES,
     LagrangianCallback,
     PIDLagrangianCallback,
@@ -76,7 +77,7 @@ INHERITED_ARGUMENTS = (
 # LazyMAPPO's default rollout in primitive steps per agent of each env copy: n_steps defaults to it converted to
 # decisions at the target (decisions_per_rollout), as LazyPPO's default n_steps is SB3 PPO's
 MAPPO_N_STEPS = 128
-# alpha_measure="evaluation" with alpha_eval_episodes=None: evaluation episodes are played on a budget of this
+# alpha_measure="evaluation" or "calibrated" with alpha_eval_episodes=None: evaluation episodes are played on a budget of this
 # fraction of the primitive steps trained
 EVAL_STEP_FRACTION = 0.1
 
@@ -91,7 +92,7 @@ RESTORED_STATE = (
     "ep_success_buffer",
     "_episode_num",
     "_current_progress_remaining",
-    # alpha_measure="evaluation": the evaluation budget and the last episode length measured
+    # alpha_measure="evaluation" or "calibrated": the evaluation budget and the last episode length measured
     "_eval_step_budget",
     "_eval_budget_timesteps",
     "_eval_episode_length",
@@ -210,11 +211,15 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     alpha follows LazyPPO's rule (:class:`sb3_lazyact.LagrangianCallback`, the same defaults): a PI controller
     (``alpha_kp``, integral gain ``alpha_lr``) adjusted once per ``alpha_update_interval`` gradient steps in steps
     scaled per rollout, holding the skip ratio in the band ``[eps, eps + skip_ratio_tolerance]``. Unlike LazyPPO's,
-    the ratio it acts on is that of whole episodes played by the deployed (deterministic) policy
-    (``alpha_measure="evaluation"``, on a budget of 10 % of the steps trained): measured at the training decision
-    states (LazyPPO's ``"deployed"``), the deterministic policy of a fine-tuned MAPPO on simple_spread skipped 0.303
-    of its own states for a target of 0.4 while the multiplier saw it above the band, because the sampled and the
-    deterministic agents reach different states; alpha weighs the cost in standard deviations of the
+    the ratio it acts on is calibrated by whole episodes played by the deployed (deterministic) policy
+    (``alpha_measure="calibrated"``): the deployed skip lengths at the training decision states (LazyPPO's
+    ``"deployed"``, thousands of decisions per rollout) plus the running mean of the offset between the skip ratio
+    of evaluation episodes (on a budget of 10 % of the steps trained) and that measure. Measured at the training
+    decision states alone, the deterministic policy of a fine-tuned MAPPO on simple_spread skipped 0.303 of its
+    own states for a target of 0.4 while the multiplier saw it above the band, because the sampled and the
+    deterministic agents reach different states; measured by the evaluation episodes alone (``"evaluation"``, about
+    3 per adjustment), the ratio swung between 0.11 and 0.37 around a target of 0.2, alpha never settled and the
+    return from scratch fell 18 % below MAPPO's; alpha weighs the cost in standard deviations of the
     reward advantage (``lagrangian_scale="reward"``). The skip head starts as LazyPPO's does
     (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target).
     ``max_skip=0`` is plain MAPPO with the same code.
@@ -272,13 +277,15 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param alpha_per_rollout: Scale each adjustment so that alpha moves ``alpha_lr * (eps - SR)`` per rollout
         whatever the number of gradient steps per rollout (see :class:`sb3_lazyact.LagrangianCallback`)
     :param skip_ratio_tolerance: Width of the band above the target (None: the one-sided constraint of the paper)
-    :param alpha_measure: ``"evaluation"`` (the skip ratio of whole episodes the deployed policy plays in a copy of
-        ``env_fn()`` before each adjustment, as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo` plays them, in the
-        states it reaches itself), ``"deployed"`` (that of the ``deterministic_skip`` rule at the training decision
-        states, LazyPPO's default) or ``"sampled"`` (that of the skip lengths drawn). None (default):
-        ``"evaluation"``, or ``"deployed"`` where ``env_fn`` is a SuperSuit vectorised env (an instance, of which no
-        new copy can be made)
-    :param alpha_eval_episodes: Episodes played before each adjustment with ``alpha_measure="evaluation"``; None
+    :param alpha_measure: ``"calibrated"`` (``"deployed"`` plus the running offset to ``"evaluation"``, see
+        :class:`sb3_lazyact.LagrangianCallback`), ``"evaluation"`` (the skip ratio of whole episodes the deployed
+        policy plays in a copy of ``env_fn()`` before each adjustment, as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo`
+        plays them, in the states it reaches itself), ``"deployed"`` (that of the ``deterministic_skip`` rule at the
+        training decision states, LazyPPO's default) or ``"sampled"`` (that of the skip lengths drawn). None
+        (default): ``"calibrated"``, or ``"deployed"`` where ``env_fn`` is a SuperSuit vectorised env (an instance,
+        of which no new copy can be made)
+    :param alpha_eval_episodes: Episodes played before each adjustment with ``alpha_measure="evaluation"`` or
+        ``"calibrated"``; None
         (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %) of the primitive steps trained, whatever
         the episode length: the budget accumulates over rollouts, and the first check after a ``train()`` plays as
         many whole episodes as it holds (their length estimated by the previous evaluation; 1 episode the first
@@ -394,10 +401,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if alpha_eval_episodes is not None:
             check_int_at_least("alpha_eval_episodes", alpha_eval_episodes, 1, "evaluation episodes per adjustment, or None")
         if alpha_measure is None:
-            alpha_measure = "deployed" if is_supersuit_vec_env(env_fn) else "evaluation"
-        if alpha_measure == "evaluation" and is_supersuit_vec_env(env_fn):
+            alpha_measure = "deployed" if is_supersuit_vec_env(env_fn) else "calibrated"
+        if alpha_measure in EVALUATION_SKIP_RATIO_MEASURES and is_supersuit_vec_env(env_fn):
             raise ValueError(
-                "alpha_measure='evaluation' plays episodes in a new copy of env_fn(), and env_fn is a SuperSuit "
+                f"alpha_measure={alpha_measure!r} plays episodes in a new copy of env_fn(), and env_fn is a SuperSuit "
                 "vectorised env (an instance): pass a function that returns the ParallelEnv instead"
             )
         if isinstance(policy, str) and policy not in self.policy_aliases:
@@ -739,14 +746,16 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         # (with "evaluation" it measures evaluation episodes instead: _measure_deployed_episodes)
         measure = self.lagrangian_callback.measure
         if measure != "evaluation":
-            self.lagrangian_callback.record([pending.deployed_skip + 1 if measure == "deployed" else pending.steps])
+            planned = measure in ("deployed", "calibrated")
+            self.lagrangian_callback.record([pending.deployed_skip + 1 if planned else pending.steps])
 
     def _measure_deployed_episodes(self) -> None:
         """
         Play episodes with the deployed policy (deterministic, per-agent action queues) in a new copy of ``env_fn()``
-        and count their decisions into the multiplier's window (``alpha_measure="evaluation"``): ``alpha_eval_episodes``
-        of them, or as many as the evaluation budget holds (see ``alpha_eval_episodes``; none if it holds less than
-        one episode, and then alpha waits for a later rollout).
+        and feed their decisions to the multiplier (``alpha_measure="evaluation"``: into its window; ``"calibrated"``:
+        into its offset, see :meth:`sb3_lazyact.LagrangianCallback.record_evaluation`): ``alpha_eval_episodes`` of
+        them, or as many as the evaluation budget holds (see ``alpha_eval_episodes``; none if it holds less than one
+        episode, and then alpha waits for a later rollout).
         """
         from sb3_lazyact.mappo.evaluation import evaluate_lazy_mappo  # it imports this module
 
@@ -767,7 +776,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if self.alpha_eval_episodes is None:
             self._eval_step_budget -= float(np.sum(result["episode_lengths"]))
             self._eval_episode_length = float(result["mean_length"])
-        self.lagrangian_callback.record_totals(result["inferences"], result["agent_steps"])
+        self.lagrangian_callback.record_evaluation(result["inferences"], result["agent_steps"])
+        if self.lagrangian_callback.measure_offset is not None:
+            self.logger.record("lazyact/measure_offset", self.lagrangian_callback.measure_offset)
         self.logger.record("lazyact/eval_skip_ratio", result["skip_ratio"])
         self.logger.record("lazyact/eval_ep_rew_mean", result["mean_reward"])
 
@@ -968,7 +979,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             self._reset_all()
         self.rollout_buffer.reset()
         if (
-            self.lagrangian_callback.measure == "evaluation"
+            self.lagrangian_callback.measure in EVALUATION_SKIP_RATIO_MEASURES
             and self.target_skip_ratio > 0.0
             and self._n_gradient_steps > self.lagrangian_callback.previous_gradient_steps
         ):
