@@ -50,6 +50,8 @@ SKIP_RATIO_MEASURES = ("sampled", "deployed", "evaluation", "calibrated")
 # evaluation episodes for the multiplier (LazyMAPPO)
 ROLLOUT_SKIP_RATIO_MEASURES = ("sampled", "deployed")
 EVALUATION_SKIP_RATIO_MEASURES = ("evaluation", "calibrated")
+# the measures whose window counts the deployed policy's skip lengths at the training decision states
+DEPLOYED_SKIP_MEASURES = ("deployed", "calibrated")
 # measure="calibrated": the weight of the newest evaluation in the running offset (an exponential moving average over
 # about the last 1 / OFFSET_EMA_WEIGHT evaluations; the first ones are averaged with equal weights)
 OFFSET_EMA_WEIGHT = 0.1
@@ -324,7 +326,7 @@ class LagrangianCallback(BaseCallback):
         if self.measure == "evaluation":
             return True  # the algorithm records its evaluation episodes (record_evaluation)
         deployed_skips = self.locals.get("deployed_skips")
-        if self.measure in ("deployed", "calibrated") and deployed_skips is not None:
+        if self.measure in DEPLOYED_SKIP_MEASURES and deployed_skips is not None:
             # a decision that would skip k states spans k + 1 of them
             self.record(np.asarray(deployed_skips, dtype=np.int64).reshape(-1) + 1)
             return True

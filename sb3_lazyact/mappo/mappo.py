@@ -21,6 +21,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import explained_variance, safe_mean
 
 from sb3_lazyact.common.lagrangian import (
+    DEPLOYED_SKIP_MEASURES,
     EVALUATION_SKIP_RATIO_MEASURES,
     SKIP_RATIO_MEASURES,
     LagrangianCallback,
@@ -285,12 +286,12 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         (default): ``"calibrated"``, or ``"deployed"`` where ``env_fn`` is a SuperSuit vectorised env (an instance,
         of which no new copy can be made)
     :param alpha_eval_episodes: Episodes played before each adjustment with ``alpha_measure="evaluation"`` or
-        ``"calibrated"``; None
-        (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %) of the primitive steps trained, whatever
-        the episode length: the budget accumulates over rollouts, and the first check after a ``train()`` plays as
-        many whole episodes as it holds (their length estimated by the previous evaluation; 1 episode the first
-        time), so alpha is adjusted once per rollout on short episodes (3.2 of simple_spread's 25-step episodes per rollout
-        of 8 x 100 steps, on average) and once per several rollouts on long ones. Episodes are seeded from ``seed`` and
+        ``"calibrated"``; None (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %) of the primitive
+        steps trained, whatever the episode length: the budget accumulates over rollouts, and the first check after a
+        ``train()`` plays as many whole episodes as it holds (their length estimated by the previous evaluation; 1
+        episode the first time), so alpha is adjusted once per rollout on short episodes (3.2 of simple_spread's
+        25-step episodes per rollout of 8 x 100 steps, on average) and once per several rollouts on long ones.
+        Episodes are seeded from ``seed`` and
         ``num_timesteps`` (a resumed run plays the same ones)
     :param lagrangian_scale: Units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see :class:`sb3_lazyact.LazyPPO`)
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
@@ -746,8 +747,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         # (with "evaluation" it measures evaluation episodes instead: _measure_deployed_episodes)
         measure = self.lagrangian_callback.measure
         if measure != "evaluation":
-            planned = measure in ("deployed", "calibrated")
-            self.lagrangian_callback.record([pending.deployed_skip + 1 if planned else pending.steps])
+            deployed = measure in DEPLOYED_SKIP_MEASURES
+            self.lagrangian_callback.record([pending.deployed_skip + 1 if deployed else pending.steps])
 
     def _measure_deployed_episodes(self) -> None:
         """
