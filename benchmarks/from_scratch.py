@@ -8,6 +8,7 @@ same seed; issue 13 asks for at least 0.95 at eps 0 and 0.5, and at eps 0 for no
 
     python -m benchmarks.from_scratch --tasks CartPole-v1 --seeds 0 1 2 --workers 2
     python -m benchmarks.from_scratch --tasks Acrobot-v1 --seeds 0 1 2 --workers 2 --name from_scratch_acrobot
+    python -m benchmarks.from_scratch --tasks LunarLander-v3 --seeds 0 1 --workers 2 --name from_scratch_lunarlander
 """
 
 import argparse
