@@ -177,6 +177,23 @@ class LagrangianCallback(BaseCallback):
         self.window_decisions += len(steps)
         self.window_steps += int(steps.sum())
 
+    def record_decisions(self, primitive_steps: np.ndarray | list[int], deployed_skips: Any = None) -> None:
+        """
+        Count a rollout's decisions into the current measurement window by what the measure acts on: with
+        ``"deployed"`` or ``"calibrated"`` the ``k + 1`` states each deployed skip length ``k`` would span (where
+        ``deployed_skips`` is given), otherwise the primitive steps the decisions ran; nothing with ``"evaluation"``,
+        whose window counts evaluation episodes (:meth:`record_evaluation`).
+
+        :param primitive_steps: Primitive steps executed by each decision
+        :param deployed_skips: The skip length the deployed policy would choose at each decision's state, or None
+        """
+        if self.measure == "evaluation":
+            return
+        if self.measure in DEPLOYED_SKIP_MEASURES and deployed_skips is not None:
+            self.record(np.asarray(deployed_skips, dtype=np.int64).reshape(-1) + 1)
+        else:
+            self.record(primitive_steps)
+
     def record_totals(self, decisions: int, primitive_steps: int) -> None:
         """
         Count decisions into the current measurement window by their totals (e.g. those of evaluation episodes).
@@ -323,15 +340,11 @@ class LagrangianCallback(BaseCallback):
         return True
 
     def _on_step(self) -> bool:
-        if self.measure == "evaluation":
-            return True  # the algorithm records its evaluation episodes (record_evaluation)
-        deployed_skips = self.locals.get("deployed_skips")
-        if self.measure in DEPLOYED_SKIP_MEASURES and deployed_skips is not None:
-            # a decision that would skip k states spans k + 1 of them
-            self.record(np.asarray(deployed_skips, dtype=np.int64).reshape(-1) + 1)
-            return True
         infos = self.locals.get("infos", [])
-        self.record([info[LAZYACT_INFO_KEY]["steps"] for info in infos if LAZYACT_INFO_KEY in info])
+        self.record_decisions(
+            [info[LAZYACT_INFO_KEY]["steps"] for info in infos if LAZYACT_INFO_KEY in info],
+            self.locals.get("deployed_skips"),
+        )
         return True
 
     def _on_rollout_start(self) -> None:

@@ -689,8 +689,7 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
             self._n_gradient_steps += 1
         self._n_updates += 1
 
-        measured = batch["deployed_skips"] + 1 if self.lagrangian_callback.measure == "deployed" else primitive_steps
-        self.lagrangian_callback.record(measured.reshape(-1))
+        self.lagrangian_callback.record_decisions(primitive_steps.reshape(-1), batch["deployed_skips"])
         if self.lagrangian_callback.maybe_update(self._n_updates):
             self.logger.record("lazyact/alpha_skip_ratio", self.lagrangian_callback.last_skip_ratio)
 

@@ -21,7 +21,6 @@ from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 from stable_baselines3.common.utils import explained_variance, safe_mean
 
 from sb3_lazyact.common.lagrangian import (
-    DEPLOYED_SKIP_MEASURES,
     EVALUATION_SKIP_RATIO_MEASURES,
     SKIP_RATIO_MEASURES,
     LagrangianCallback,
@@ -291,8 +290,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         ``train()`` plays as many whole episodes as it holds (their length estimated by the previous evaluation; 1
         episode the first time), so alpha is adjusted once per rollout on short episodes (3.2 of simple_spread's
         25-step episodes per rollout of 8 x 100 steps, on average) and once per several rollouts on long ones.
-        Episodes are seeded from ``seed`` and
-        ``num_timesteps`` (a resumed run plays the same ones)
+        Episodes are seeded from ``seed`` and ``num_timesteps`` (a resumed run plays the same ones)
     :param lagrangian_scale: Units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see :class:`sb3_lazyact.LazyPPO`)
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
@@ -745,10 +743,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         )
         # the multiplier measures the steps the decision ran, or those the deployed policy would have planned there
         # (with "evaluation" it measures evaluation episodes instead: _measure_deployed_episodes)
-        measure = self.lagrangian_callback.measure
-        if measure != "evaluation":
-            deployed = measure in DEPLOYED_SKIP_MEASURES
-            self.lagrangian_callback.record([pending.deployed_skip + 1 if deployed else pending.steps])
+        self.lagrangian_callback.record_decisions([pending.steps], [pending.deployed_skip])
 
     def _measure_deployed_episodes(self) -> None:
         """
