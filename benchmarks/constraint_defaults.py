@@ -80,15 +80,24 @@ def normalised(score: float, ppo_score: float, random_score: float) -> float:
     return (score - random_score) / (ppo_score - random_score)
 
 
-def run_cell(task: str, eps: float, seed: int, variant: str, budget: int) -> dict[str, Any]:
-    """Fine-tune one (task, eps, seed) and evaluate it."""
+def run_cell(
+    task: str, eps: float, seed: int, variant: str, budget: int, ppo_settings: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """
+    Fine-tune one (task, eps, seed) and evaluate it.
+
+    :param ppo_settings: PPO hyperparameters of the fine-tuning (n_steps, batch_size, learning_rate, ...) that
+        replace those ``from_ppo`` inherits; the variant's overrides apply on top
+    """
     th.set_num_threads(1)
     hyperparameters = zoo_hyperparameters(task)
     ppo, record = load_baseline(task, seed=0)
     env = make_lazy_vec_env(
         task, n_envs=int(hyperparameters.get("n_envs", 1)), max_skip=MAX_SKIP, gamma=float(ppo.gamma), seed=seed
     )
-    model = LazyPPO.from_ppo(ppo, env, max_skip=MAX_SKIP, target_skip_ratio=eps, seed=seed, **VARIANTS[variant])
+    model = LazyPPO.from_ppo(
+        ppo, env, max_skip=MAX_SKIP, target_skip_ratio=eps, seed=seed, **{**(ppo_settings or {}), **VARIANTS[variant]}
+    )
     trace = ConstraintTrace()
     start = time.perf_counter()
     model.learn(budget, callback=trace)

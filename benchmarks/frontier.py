@@ -4,10 +4,13 @@ The skip/score frontier: LazyPPO with the defaults against the trivial lazy poli
 Per task and seed, from the shipped rl-zoo PPO baseline (``benchmarks.baselines``), for the same budget of
 primitive steps:
 
-- **LazyPPO** at each target eps: ``LazyPPO.from_ppo(ppo, env, max_skip=9, target_skip_ratio=eps).learn(budget)``,
-  nothing else set (``benchmarks.constraint_defaults.run_cell``), deployed with ``predict(deterministic=True)``;
+- **LazyPPO** at each target eps: ``LazyPPO.from_ppo(ppo, env, max_skip=9, target_skip_ratio=eps,
+  **FINETUNE_PPO_SETTINGS.get(task, {})).learn(budget)`` (``benchmarks.constraint_defaults.run_cell``): every skip
+  and multiplier knob LazyPPO's default, the PPO settings the baseline's or the task's fine-tuning settings (only
+  those issue 13 lets a user set per task: rollout, batch, learning rate, entropy), deployed with
+  ``predict(deterministic=True)``;
 - **PPO with a fixed repeat n** (every action held for n primitive steps, skip ratio ``1 - 1/n``): the same
-  baseline fine-tuned on the repeated env with its own hyperparameters and ``gamma^n`` per decision until it has
+  baseline fine-tuned on the repeated env with the same PPO settings and ``gamma^n`` per decision until it has
   run the same number of primitive steps (n = 1 is plain PPO given the same extra budget);
 - **TempoDQN** (TempoRL, the action repeat learned by a skip Q-network) trained from scratch with rl-zoo's DQN
   hyperparameters of the task for rl-zoo's DQN budget (it is not a fine-tuning method), if rl-zoo has them.
@@ -44,7 +47,11 @@ from benchmarks.baselines import load_baseline, paths, zoo_hyperparameters
 from benchmarks.common import RESULTS_DIR, write_results
 from benchmarks.constraint_defaults import BUDGETS, EVAL_EPISODES, eval_env, normalised, run_cell
 from sb3_lazyact import evaluate_lazy_policy
+from sb3_lazyact.quickstart import FINETUNE_KWARGS
 
+# Per task, the PPO settings of the fine-tuning where they are not the baseline's (``from_ppo`` inherits the rest);
+# both LazyPPO and the fixed-repeat PPO fine-tune with them. CartPole's are the quickstart's: PPO settings only.
+FINETUNE_PPO_SETTINGS: dict[str, dict[str, Any]] = {"CartPole-v1": FINETUNE_KWARGS}
 TARGETS = (0.5, 0.7, 0.8, 0.85)
 REPEATS = (2, 3, 5, 7)
 CELL_DIR = RESULTS_DIR / "frontier_cells"
@@ -120,9 +127,8 @@ def repeat_cell(task: str, repeat: int, seed: int, budget: int) -> dict[str, Any
     hyperparameters = zoo_hyperparameters(task)
     ppo, _ = load_baseline(task, seed=0)
     env = with_baseline_normalisation(task, repeat_env(task, int(hyperparameters.get("n_envs", 1)), seed, repeat))
-    model = PPO.load(
-        str(paths(task, 0)[0]), env=env, device="cpu", seed=seed, custom_objects={"gamma": float(ppo.gamma) ** repeat}
-    )
+    settings = {**FINETUNE_PPO_SETTINGS.get(task, {}), "gamma": float(ppo.gamma) ** repeat}
+    model = PPO.load(str(paths(task, 0)[0]), env=env, device="cpu", seed=seed, custom_objects=settings)
     counter = PrimitiveBudget(budget)
     start = time.perf_counter()
     model.learn(budget, callback=counter)
@@ -145,8 +151,8 @@ def repeat_cell(task: str, repeat: int, seed: int, budget: int) -> dict[str, Any
 
 
 def lazy_cell(task: str, eps: float, seed: int, budget: int) -> dict[str, Any]:
-    """LazyPPO with the defaults at target eps, deployed with its default rule."""
-    cell = run_cell(task, eps, seed, "defaults", budget)
+    """LazyPPO with the defaults (and the task's fine-tuning PPO settings) at target eps, deployed with its default rule."""
+    cell = run_cell(task, eps, seed, "defaults", budget, ppo_settings=FINETUNE_PPO_SETTINGS.get(task))
     deployed = cell["deployed"][cell["default_rule"]]
     return {
         "kind": "lazy",
@@ -227,6 +233,8 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     else:
         result = tempo_cell(task, seed)
     result.update(task=task, seed=seed, budget=result.get("budget", budget), commit=job["commit"])
+    if job["kind"] != "tempo":
+        result["ppo_settings"] = repr(FINETUNE_PPO_SETTINGS.get(task, {}))
     CELL_DIR.mkdir(parents=True, exist_ok=True)
     cell_path(job).write_text(json.dumps(result, default=float) + "\n")
     label = {"lazy": f"eps {job.get('eps')}", "repeat": f"repeat {job.get('repeat')}", "tempo": "TempoDQN"}[job["kind"]]
@@ -343,12 +351,19 @@ def plot(summary: dict[str, Any], cells: list[dict[str, Any]], path: Path) -> No
 def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[int, tuple[float, float]]) -> str:
     task = summary["task"]
     budget = BUDGETS[task]
+    settings = FINETUNE_PPO_SETTINGS.get(task)
+    ppo_settings = (
+        f"the fine-tuning PPO settings `{settings!r}` (PPO settings only; the same for the fixed repeat), "
+        if settings
+        else "the baseline's PPO settings, "
+    )
     lines = [
         f"# Skip/score frontier on {task}",
         "",
-        f"From the shipped PPO baseline, {budget} primitive steps of fine-tuning each: LazyPPO with the defaults "
-        "(`from_ppo(ppo, env, max_skip=9, target_skip_ratio=eps)`, deployed deterministically) and PPO with a fixed "
-        "action repeat n (gamma^n per decision); TempoDQN from scratch on rl-zoo's DQN budget. Deterministic "
+        f"From the shipped PPO baseline, {budget} primitive steps of fine-tuning each, with {ppo_settings}"
+        "every skip and multiplier knob LazyPPO's default: LazyPPO (`from_ppo(ppo, env, max_skip=9, "
+        "target_skip_ratio=eps)`, deployed deterministically) and PPO with a fixed action repeat n (gamma^n per "
+        "decision); TempoDQN from scratch on rl-zoo's DQN budget. Deterministic "
         f"evaluation on {EVAL_EPISODES} seeded episodes; normalised score (S - S_random) / (S_PPO - S_random), "
         "S_PPO the baseline's score on the same episodes.",
         "",

@@ -28,31 +28,16 @@ PRETRAIN_KWARGS: dict[str, Any] = dict(
     clip_range=lambda progress: 0.2 * progress,
 )
 
-# Constrained fine-tuning (benchmarks/results/cartpole_finetune.md: 10 seeds per target; tune_*.md compare variants
-# of the previous recipe). A skip entropy bonus of 0.1 keeps long skips explored after the skip head starts at
-# k = 0, and a learning rate decayed linearly to 0 settles the policy that is deployed; the action head sees
-# onehot(k) and keeps a small entropy bonus.
+# Constrained fine-tuning: PPO settings only (what rl-zoo sets per task for PPO). Every skip-head and multiplier knob
+# is LazyPPO's default, so this is what a user writes for CartPole (benchmarks/results/cartpole_finetune.md: 10 seeds
+# per target). Against ``from_ppo``'s inherited settings (the PPO's 32-step rollouts in 256-sample mini-batches and
+# its learning rate), fine-tuning updates on shorter rollouts of decisions in smaller mini-batches, with a learning
+# rate decayed linearly to 0 that settles the deployed policy, and a small action entropy bonus.
 FINETUNE_KWARGS: dict[str, Any] = dict(
     n_steps=64,
     batch_size=128,
-    n_epochs=20,
     learning_rate=LinearSchedule(2e-3, 0.0, 1.0),
-    skip_lr_scale=5.0,
-    clip_range=0.2,
-    alpha_lr=0.5,
-    alpha_update_interval=100,
-    skip_ent_coef=0.1,
     ent_coef=0.01,
-    trainable="all",
-    initial_no_skip_prob=0.98,
-    # the multiplier and deployment rule this recipe was measured with (LazyPPO's defaults before the constraint
-    # issue): raw advantages, one-sided dual ascent per 100 gradient steps on the sampled skip ratio, mode of pi_k
-    lagrangian_scale="none",
-    alpha_kp=0.0,
-    alpha_per_rollout=False,
-    skip_ratio_tolerance=None,
-    alpha_measure="sampled",
-    policy_kwargs=dict(condition_action_on_skip=True, deterministic_skip="mode"),
 )
 
 
