@@ -6,9 +6,7 @@ benchmarks/results/cartpole_finetune.md.
 """
 
 import gymnasium as gym
-import numpy as np
 import pytest
-import torch as th
 
 from benchmarks.baselines import load_baseline
 from benchmarks.cartpole_finetune import eval_env
@@ -19,8 +17,8 @@ from sb3_lazyact.quickstart import ENV_ID, PRETRAIN_KWARGS, finetune_lazy
 @pytest.fixture(scope="module")
 def pretrained():
     # The shipped CartPole baseline was trained with rl-zoo's hyperparameters, which are quickstart.pretrain_ppo's,
-    # on the same budget and seed: its weights equal those of pretrain_ppo(100_000, seed=0) (checked when it was
-    # switched to; loading it saves CI the 80 s of training)
+    # on the same budget and seed (loading it saves CI the 80 s of training). Its weights equalled those of
+    # pretrain_ppo(100_000, seed=0) on the machine that trained it; on another CPU they differ (both score 500)
     ppo, record = load_baseline(ENV_ID, seed=0)
     assert record["budget"] == 100_000 and record["hyperparameters"]["gamma"] == str(PRETRAIN_KWARGS["gamma"])
     result = evaluate_lazy_policy(ppo, gym.make(ENV_ID), n_eval_episodes=10, count_flops=False)
@@ -29,20 +27,18 @@ def pretrained():
 
 
 def test_recipe_fine_tunes_the_converted_ppo_to_a_lazy_policy(pretrained):
+    # The recipe sets PPO settings only: the skip head starts at the target (from_ppo's default), so the converted
+    # policy skips about 0.8 of the states from the start while holding the PPO's actions, which CartPole does not
+    # survive; fine-tuning must learn to act under the constraint without leaving it
     model = finetune_lazy(pretrained, target_skip_ratio=0.8, total_timesteps=0, seed=0)
-    start = evaluate_lazy_policy(model, gym.make(ENV_ID), n_eval_episodes=3, count_flops=False)
-    assert start["skip_ratio"] == 0.0 and start["mean_reward"] >= 475, "the converted policy acts as the PPO did"
-    # expected skip ratio of the stochastic policy at the start: E[k] / (E[k] + 1) < 0.1
-    obs = th.as_tensor(np.random.default_rng(0).uniform(-0.2, 0.2, size=(256, 4)), dtype=th.float32)
-    probs = model.policy.get_distribution(obs).skip_distribution.distribution.probs
-    mean_skip = (probs * th.arange(probs.shape[1])).sum(dim=1).mean().item()
-    assert mean_skip / (mean_skip + 1) < 0.1, "the converted policy starts by skipping almost nothing"
-    model.learn(60_000, reset_num_timesteps=False)
+    start = evaluate_lazy_policy(model, eval_env(seed=0), n_eval_episodes=10, count_flops=False)
+    assert 0.75 <= start["skip_ratio"] <= 0.85 and start["mean_reward"] < 100
+    model.learn(100_000)
     result = evaluate_lazy_policy(model, eval_env(seed=0), n_eval_episodes=10, count_flops=False)
-    assert model.alpha > 0.5, "the constraint binds at 0.8: the multiplier is still pushing"
-    assert result["skip_ratio"] >= 0.7
-    assert result["mean_reward"] >= 400
-    assert skip_ratio(model.rollout_buffer.primitive_steps.flatten()) >= 0.6
+    assert result["skip_ratio"] >= 0.77, "the deployed policy meets the target (eps - 0.03)"
+    assert skip_ratio(model.rollout_buffer.primitive_steps.flatten()) >= 0.77, "so does the trained one"
+    # 500 in the benchmark's runs of this seed; a policy that has not learned to act under skipping scores under 100
+    assert result["mean_reward"] >= 150
 
 
 @pytest.mark.slow
