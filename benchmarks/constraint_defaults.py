@@ -33,7 +33,7 @@ BAND_BELOW, BAND_ABOVE = 0.03, 0.10
 SKIP_RULES = ("mode", "mean", "sample")
 # Named sets of overrides: "defaults" is the package's defaults; "previous_defaults" those before the constraint
 # issue (heads only, P(k = 0) = 0.99 start, raw advantages, one-sided dual ascent of 0.05 per 100 gradient steps on
-# the sampled skip ratio, the mode of pi_k deployed)
+# the sampled skip ratio, the mode of pi_k deployed); "faster_skip_head" a candidate default (see below)
 VARIANTS: dict[str, dict[str, Any]] = {
     "defaults": {},
     "previous_defaults": dict(
@@ -47,6 +47,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
         alpha_measure="sampled",
         policy_kwargs=dict(deterministic_skip="mode"),
     ),
+    # candidate default for from_ppo: the skip head, the one head a conversion does not pre-train, at 5x the rate
+    "faster_skip_head": dict(skip_lr_scale=5.0),
 }
 
 
