@@ -11,7 +11,9 @@ multiplier did not have to do.
 
 import argparse
 import ast
+import multiprocessing
 import time
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -32,6 +34,45 @@ def eval_env(seed: int) -> VecEnv:
     return make_vec_env(ENV_ID, n_envs=1, seed=1000 + seed)
 
 
+def run_seed(job: tuple[int, argparse.Namespace, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Pre-train the seed's PPO and fine-tune it under every target (in a worker process when ``--workers`` > 1)."""
+    seed, args, overrides = job
+    th.set_num_threads(1)
+    runs = []
+    ppo = pretrain_ppo(args.pretrain_timesteps, seed=seed)
+    ppo_eval = evaluate_lazy_policy(ppo, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False)
+    for target in args.targets:
+        start = time.perf_counter()
+        lazy = finetune_lazy(ppo, target, args.finetune_timesteps, seed=seed, **overrides)
+        seconds = time.perf_counter() - start
+        det = evaluate_lazy_policy(lazy, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False)
+        sto = evaluate_lazy_policy(lazy, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False, deterministic=False)
+        run = dict(
+            seed=seed,
+            target=target,
+            ppo_return=ppo_eval["mean_reward"],
+            det_return=det["mean_reward"],
+            det_return_std=det["std_reward"],
+            det_skip_ratio=det["skip_ratio"],
+            stoch_return=sto["mean_reward"],
+            stoch_skip_ratio=sto["skip_ratio"],
+            alpha=lazy.alpha,
+            decisions=lazy.num_decisions,
+            primitive_steps=lazy.num_timesteps,
+            gradient_steps=lazy._n_gradient_steps,
+            finetune_seconds=seconds,
+            # the LazyPPO issue's bar, defined at its two targets (None elsewhere, e.g. the unconstrained 0.0)
+            meets_issue_criterion=(
+                bool(det["mean_reward"] >= 475 and det["skip_ratio"] >= ISSUE_MIN_SKIP_RATIO[target])
+                if target in ISSUE_MIN_SKIP_RATIO
+                else None
+            ),
+        )
+        runs.append(run)
+        print({k: round(v, 3) if isinstance(v, float) else v for k, v in run.items()}, flush=True)
+    return runs
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -43,44 +84,16 @@ def main() -> None:
         "--set", nargs="*", default=[], metavar="KEY=VALUE", help="override fine-tuning hyperparameters (Python literals)"
     )
     parser.add_argument("--name", default="cartpole_finetune", help="base name of the result files")
+    parser.add_argument("--workers", type=int, default=1, help="seeds run at once (one torch thread each)")
     args = parser.parse_args()
     overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
-    th.set_num_threads(1)
-    runs = []
-    for seed in args.seeds:
-        ppo = pretrain_ppo(args.pretrain_timesteps, seed=seed)
-        ppo_eval = evaluate_lazy_policy(ppo, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False)
-        for target in args.targets:
-            start = time.perf_counter()
-            lazy = finetune_lazy(ppo, target, args.finetune_timesteps, seed=seed, **overrides)
-            seconds = time.perf_counter() - start
-            det = evaluate_lazy_policy(lazy, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False)
-            sto = evaluate_lazy_policy(
-                lazy, eval_env(seed), n_eval_episodes=args.episodes, count_flops=False, deterministic=False
-            )
-            run = dict(
-                seed=seed,
-                target=target,
-                ppo_return=ppo_eval["mean_reward"],
-                det_return=det["mean_reward"],
-                det_return_std=det["std_reward"],
-                det_skip_ratio=det["skip_ratio"],
-                stoch_return=sto["mean_reward"],
-                stoch_skip_ratio=sto["skip_ratio"],
-                alpha=lazy.alpha,
-                decisions=lazy.num_decisions,
-                primitive_steps=lazy.num_timesteps,
-                gradient_steps=lazy._n_gradient_steps,
-                finetune_seconds=seconds,
-                # the LazyPPO issue's bar, defined at its two targets (None elsewhere, e.g. the unconstrained 0.0)
-                meets_issue_criterion=(
-                    bool(det["mean_reward"] >= 475 and det["skip_ratio"] >= ISSUE_MIN_SKIP_RATIO[target])
-                    if target in ISSUE_MIN_SKIP_RATIO
-                    else None
-                ),
-            )
-            runs.append(run)
-            print({k: round(v, 3) if isinstance(v, float) else v for k, v in run.items()}, flush=True)
+    jobs = [(seed, args, overrides) for seed in args.seeds]
+    if args.workers > 1 and len(jobs) > 1:
+        with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
+            per_seed = pool.map(run_seed, jobs, chunksize=1)
+    else:
+        per_seed = [run_seed(job) for job in jobs]
+    runs = [run for seed_runs in per_seed for run in seed_runs]
 
     lines = [
         "# CartPole-v1: PPO pre-training, then LazyPPO fine-tuning under a skip target",
