@@ -8,7 +8,11 @@ evaluated deterministically on ``EVAL_EPISODES`` seeded episodes. The checkpoint
 ``VecNormalize`` statistics ``<task>_ppo_seed<s>_vecnormalize.pkl`` where rl-zoo normalises) and a JSON record of its
 score, budget, command and package versions go to ``benchmarks/checkpoints/``.
 
-    python -m benchmarks.baselines --tasks CartPole-v1 Acrobot-v1 LunarLander-v3 --seed 0
+rl-zoo has no MinAtar entry: MinAtar Breakout's PPO uses the benchmark suite's settings (``NOT_IN_ZOO``: the
+PPO-on-MinAtar settings of the Atari recipe, 8 envs, 128-step rollouts, the MinAtar CNN), and its env is built with
+a 10,000-step time limit (``benchmarks.common.env_source``).
+
+    python -m benchmarks.baselines --tasks CartPole-v1 Acrobot-v1 LunarLander-v3 MinAtar/Breakout-v1 --seed 0
 
 Load one with :func:`load_baseline`.
 """
@@ -29,13 +33,31 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from benchmarks.common import command_line, versions
+from benchmarks.common import command_line, env_source, versions
+from sb3_lazyact import MinAtarCNN
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 EVAL_EPISODES = 20
 # Primitive-step budgets: rl-zoo's for CartPole; Acrobot and LunarLander reach rl-zoo-level scores well before
 # rl-zoo's 1M steps
-BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 300_000, "LunarLander-v3": 1_000_000}
+# MinAtar Breakout: the benchmark suite's paper-profile pre-training budget (3M steps, about 15 minutes on one core)
+BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 300_000, "LunarLander-v3": 1_000_000, "MinAtar/Breakout-v1": 3_000_000}
+# PPO settings of tasks rl-zoo has no entry for, in rl-zoo's format (benchmarks.suite.TASKS uses the same)
+NOT_IN_ZOO: dict[str, dict[str, Any]] = {
+    "MinAtar/Breakout-v1": dict(
+        n_envs=8,
+        policy="MlpPolicy",
+        n_steps=128,
+        batch_size=256,
+        n_epochs=4,
+        learning_rate=5e-4,
+        gae_lambda=0.95,
+        gamma=0.99,
+        ent_coef=0.01,
+        clip_range=0.2,
+        policy_kwargs=dict(features_extractor_class=MinAtarCNN, features_extractor_kwargs=dict(features_dim=128), net_arch=[]),
+    )
+}
 # Random-policy scores (uniform actions, the same seeded episodes), for normalised scores
 RANDOM_EPISODES = 100
 
@@ -43,8 +65,11 @@ RANDOM_EPISODES = 100
 def zoo_hyperparameters(task: str) -> dict[str, Any]:
     """
     :param task: Gymnasium env id
-    :return: rl-zoo's PPO hyperparameters for it, as stored in the installed rl-zoo3
+    :return: rl-zoo's PPO hyperparameters for it, as stored in the installed rl-zoo3 (``NOT_IN_ZOO``'s where rl-zoo
+        has none)
     """
+    if task in NOT_IN_ZOO:
+        return dict(NOT_IN_ZOO[task])
     path = Path(rl_zoo3.__file__).resolve().parent / "hyperparams" / "ppo.yml"
     with open(path) as file:
         return dict(yaml.safe_load(file)[task])
@@ -81,7 +106,7 @@ def paths(task: str, seed: int) -> tuple[Path, Path, Path]:
 
 
 def train_env(task: str, seed: int, hyperparameters: dict[str, Any]) -> VecEnv:
-    env = make_vec_env(task, n_envs=int(hyperparameters.get("n_envs", 1)), seed=seed)
+    env = make_vec_env(env_source(task), n_envs=int(hyperparameters.get("n_envs", 1)), seed=seed)
     if hyperparameters.get("normalize"):
         env = VecNormalize(env, gamma=float(hyperparameters.get("gamma", 0.99)))
     return env
@@ -93,7 +118,8 @@ def random_score(task: str, seed: int, episodes: int = RANDOM_EPISODES) -> float
     """
     import gymnasium as gym
 
-    env = gym.make(task)
+    source = env_source(task)
+    env = gym.make(source) if isinstance(source, str) else source()
     env.action_space.seed(seed)
     returns = []
     for episode in range(episodes):
@@ -125,7 +151,7 @@ def load_baseline(task: str, seed: int = 0, env: VecEnv | None = None) -> tuple[
         )
     record = json.loads(record_path.read_text())
     if env is None:
-        env = make_vec_env(task, n_envs=1, seed=seed)
+        env = make_vec_env(env_source(task), n_envs=1, seed=seed)
     if normalizer_path.exists():
         env = VecNormalize.load(str(normalizer_path), env)
         env.training = False
@@ -147,7 +173,7 @@ def train_baseline(task: str, seed: int) -> dict[str, Any]:
     model.save(str(zip_path))
     if isinstance(env, VecNormalize):
         env.save(str(normalizer_path))
-    eval_env = make_vec_env(task, n_envs=1, seed=10_000 + seed * 1_000)
+    eval_env = make_vec_env(env_source(task), n_envs=1, seed=10_000 + seed * 1_000)
     if isinstance(env, VecNormalize):
         eval_env = VecNormalize.load(str(normalizer_path), eval_env)
         eval_env.training = False

@@ -3,6 +3,7 @@
 import json
 import platform
 import sys
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,31 @@ PACKAGES = (
     "ale-py",
     "ray",
 )
+
+
+# Time limits of tasks whose env has none (MinAtar's episodes can run forever)
+MINATAR_MAX_EPISODE_STEPS = 10_000
+
+
+def make_minatar_breakout(**kwargs: Any) -> Any:
+    """MinAtar Breakout with its time limit, registered in whichever process builds it (each Ray actor is one)."""
+    import gymnasium as gym
+    from minatar.gym import register_envs
+
+    if "MinAtar/Breakout-v1" not in gym.registry:
+        register_envs()
+    return gym.make("MinAtar/Breakout-v1", max_episode_steps=MINATAR_MAX_EPISODE_STEPS, **kwargs)
+
+
+def env_source(task: str) -> str | Callable[..., Any]:
+    """
+    :param task: Gymnasium env id
+    :return: What ``make_vec_env`` (or ``make_lazy_vec_env``) builds the task from: the id, or for MinAtar Breakout
+        a factory that registers it and sets its time limit
+    """
+    if task == "MinAtar/Breakout-v1":
+        return make_minatar_breakout
+    return task
 
 
 def versions() -> dict[str, str]:

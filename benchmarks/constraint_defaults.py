@@ -22,12 +22,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 from benchmarks.baselines import load_baseline, zoo_hyperparameters
-from benchmarks.common import write_results
+from benchmarks.common import env_source, write_results
 from sb3_lazyact import LazyPPO, evaluate_lazy_policy, make_lazy_vec_env
 from sb3_lazyact.common.wrappers import LAZYACT_INFO_KEY
 
 MAX_SKIP = 9
-BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 150_000, "LunarLander-v3": 200_000}
+BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 150_000, "LunarLander-v3": 200_000, "MinAtar/Breakout-v1": 300_000}
 EVAL_EPISODES = 10
 BAND_BELOW, BAND_ABOVE = 0.03, 0.10
 SKIP_RULES = ("mode", "mean", "sample")
@@ -75,7 +75,7 @@ class ConstraintTrace(BaseCallback):
 
 
 def eval_env(task: str, seed: int) -> Any:
-    return make_vec_env(task, n_envs=1, seed=10_000 + seed)
+    return make_vec_env(env_source(task), n_envs=1, seed=10_000 + seed)
 
 
 def normalised(score: float, ppo_score: float, random_score: float) -> float:
@@ -95,7 +95,7 @@ def run_cell(
     hyperparameters = zoo_hyperparameters(task)
     ppo, record = load_baseline(task, seed=0)
     env = make_lazy_vec_env(
-        task, n_envs=int(hyperparameters.get("n_envs", 1)), max_skip=MAX_SKIP, gamma=float(ppo.gamma), seed=seed
+        env_source(task), n_envs=int(hyperparameters.get("n_envs", 1)), max_skip=MAX_SKIP, gamma=float(ppo.gamma), seed=seed
     )
     model = LazyPPO.from_ppo(
         ppo, env, max_skip=MAX_SKIP, target_skip_ratio=eps, seed=seed, **{**(ppo_settings or {}), **VARIANTS[variant]}

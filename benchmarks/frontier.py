@@ -44,7 +44,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from benchmarks.baselines import load_baseline, paths, zoo_hyperparameters
-from benchmarks.common import RESULTS_DIR, write_results
+from benchmarks.common import RESULTS_DIR, env_source, write_results
 from benchmarks.constraint_defaults import BUDGETS, EVAL_EPISODES, eval_env, normalised, run_cell
 from sb3_lazyact import evaluate_lazy_policy
 from sb3_lazyact.quickstart import FINETUNE_KWARGS
@@ -100,7 +100,9 @@ class PrimitiveBudget(BaseCallback):
 
 
 def repeat_env(task: str, n_envs: int, seed: int, repeat: int) -> VecEnv:
-    return make_vec_env(task, n_envs=n_envs, seed=seed, wrapper_class=FixedRepeat, wrapper_kwargs={"repeat": repeat})
+    return make_vec_env(
+        env_source(task), n_envs=n_envs, seed=seed, wrapper_class=FixedRepeat, wrapper_kwargs={"repeat": repeat}
+    )
 
 
 def with_baseline_normalisation(task: str, env: VecEnv) -> VecEnv:

@@ -27,8 +27,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import LinearSchedule
 
 from benchmarks.baselines import random_score
-from benchmarks.common import RESULTS_DIR, write_results
-from benchmarks.impala_throughput import make_minatar_breakout
+from benchmarks.common import RESULTS_DIR, make_minatar_breakout, write_results
 from benchmarks.suite import MINATAR_CNN, TASKS
 from sb3_lazyact import LazyPPO, evaluate_lazy_policy, make_lazy_vec_env
 from sb3_lazyact.common.semi_mdp import decisions_at_target

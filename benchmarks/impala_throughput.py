@@ -27,7 +27,7 @@ import numpy as np
 import ray
 import torch as th
 
-from benchmarks.common import RESULTS_DIR, write_results
+from benchmarks.common import RESULTS_DIR, make_minatar_breakout, write_results
 from sb3_lazyact import MinAtarCNN
 from sb3_lazyact.common.lagrangian import skip_ratio
 from sb3_lazyact.impala import LazyIMPALA
@@ -43,16 +43,6 @@ UNROLL_LENGTH = 5
 SECONDS = 20.0
 WARMUP_SECONDS = 3.0
 SEED = 0
-
-
-def make_minatar_breakout(**kwargs: Any) -> Any:
-    """MinAtar Breakout, registered in whichever process builds it (each Ray actor is one)."""
-    import gymnasium as gym
-    from minatar.gym import register_envs
-
-    if "MinAtar/Breakout-v1" not in gym.registry:
-        register_envs()
-    return gym.make("MinAtar/Breakout-v1", max_episode_steps=10_000, **kwargs)
 
 
 def make_model(task: str, target: float, quantize: bool, n_actors: int) -> LazyIMPALA:

@@ -169,3 +169,25 @@ def test_pistonball_benchmark_trains_both_models_and_counts_agent_steps():
     assert random["agent_steps_per_second"] > 0 and np.isfinite(random["mean_return"])
     for model in (mappo, lazy):
         model.env.close()
+
+
+def test_minatar_breakout_baseline_ships_with_its_settings_and_time_limit():
+    """rl-zoo has no MinAtar entry: the shipped baseline uses the suite's settings and the 10,000-step time limit."""
+    from benchmarks.baselines import BUDGETS, load_baseline, zoo_hyperparameters
+    from benchmarks.common import MINATAR_MAX_EPISODE_STEPS, env_source
+    from benchmarks.constraint_defaults import eval_env
+    from sb3_lazyact import MinAtarCNN, evaluate_lazy_policy
+
+    task = "MinAtar/Breakout-v1"
+    assert env_source("CartPole-v1") == "CartPole-v1"
+    env = env_source(task)()
+    assert env.spec.max_episode_steps == MINATAR_MAX_EPISODE_STEPS
+    env.close()
+    assert zoo_hyperparameters(task)["policy_kwargs"]["features_extractor_class"] is MinAtarCNN
+    ppo, record = load_baseline(task)
+    assert record["budget"] == BUDGETS[task]
+    assert isinstance(ppo.policy.features_extractor, MinAtarCNN)
+    # a policy that has learned: the record's score is far above random, and so is a fresh evaluation of the zip
+    assert record["score_mean"] > 10 * record["random_score"]
+    result = evaluate_lazy_policy(ppo, eval_env(task, 0), n_eval_episodes=3, count_flops=False)
+    assert result["mean_reward"] > 5 * record["random_score"]
