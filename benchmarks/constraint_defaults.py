@@ -27,7 +27,10 @@ from sb3_lazyact import LazyPPO, evaluate_lazy_policy, make_lazy_vec_env
 from sb3_lazyact.common.wrappers import LAZYACT_INFO_KEY
 
 MAX_SKIP = 9
-BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 150_000, "LunarLander-v3": 200_000, "MinAtar/Breakout-v1": 300_000}
+# Fine-tuning budgets (primitive steps). MinAtar Breakout: a third of its baseline's 3M steps of pre-training; any skipping
+# at all first drops its PPO from 14.8 to about 1 (the converted start, or a repeat of 2), and at 300k (commit cf8783a)
+# LazyPPO had won back only 0.61 of the score at eps 0.5
+BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 150_000, "LunarLander-v3": 200_000, "MinAtar/Breakout-v1": 1_000_000}
 EVAL_EPISODES = 10
 BAND_BELOW, BAND_ABOVE = 0.03, 0.10
 SKIP_RULES = ("mode", "mean", "sample")
