@@ -1,8 +1,8 @@
 """
 The skip/score frontier: LazyPPO with the defaults against the trivial lazy policy, PPO with a fixed action repeat.
 
-Per task and seed, from the shipped rl-zoo PPO baseline (``benchmarks.baselines``), for the same budget of
-primitive steps:
+Per task and seed, from the shipped PPO baseline (``benchmarks.baselines``: rl-zoo's hyperparameters, the suite's on
+MinAtar), for the same budget of primitive steps:
 
 - **LazyPPO** at each target eps: ``LazyPPO.from_ppo(ppo, env, max_skip=9, target_skip_ratio=eps,
   **FINETUNE_PPO_SETTINGS.get(task, {})).learn(budget)`` (``benchmarks.constraint_defaults.run_cell``): every skip
