@@ -164,6 +164,12 @@ def lazy_cell(task: str, eps: float, seed: int, budget: int) -> dict[str, Any]:
         "in_band": deployed["in_band"],
         "alpha": cell["alpha"],
         "trace": cell["trace"],
+        "default_rule": cell["default_rule"],
+        # the same trained model deployed with every rule of deterministic_skip (the frontier uses the default)
+        "rules": {
+            rule: {key: deployed[key] for key in ("score", "skip_ratio", "in_band")}
+            for rule, deployed in cell["deployed"].items()
+        },
         "sampled": cell["sampled"],
         "train_seconds": cell["train_seconds"],
     }
@@ -350,6 +356,36 @@ def plot(summary: dict[str, Any], cells: list[dict[str, Any]], path: Path) -> No
     plt.close(figure)
 
 
+def rules_table(cells: list[dict[str, Any]], scores: dict[int, tuple[float, float]]) -> list[str]:
+    """
+    :return: Markdown lines: per eps, the mean normalised score and deployed skip ratio of the LazyPPO models under
+        each ``deterministic_skip`` rule and with sampled skip lengths and actions (cells that recorded them)
+    """
+    lazy = [cell for cell in cells if cell["kind"] == "lazy" and "rules" in cell]
+    if not lazy:
+        return []
+    rules = list(lazy[0]["rules"])
+    lines = [
+        "",
+        f"The same LazyPPO models deployed with each `deterministic_skip` rule (default: `{lazy[0]['default_rule']}`) and "
+        "sampled (`deterministic=False`): mean normalised score / mean deployed skip ratio, seeds in band:",
+        "",
+        "| eps | seeds | " + " | ".join(f"`{rule}`" for rule in rules) + " | sampled |",
+        "|---|---|" + "---|" * (len(rules) + 1),
+    ]
+    for eps in sorted({cell["eps"] for cell in lazy}):
+        group = [cell for cell in lazy if cell["eps"] == eps]
+        parts = []
+        for results in [[cell["rules"][rule] for cell in group] for rule in rules] + [[cell["sampled"] for cell in group]]:
+            values = [normalised(result["score"], *scores[cell["seed"]]) for result, cell in zip(results, group, strict=True)]
+            parts.append(
+                f"{np.mean(values):.2f} / {np.mean([r['skip_ratio'] for r in results]):.3f}, "
+                f"{sum(bool(r['in_band']) for r in results)}/{len(results)}"
+            )
+        lines.append(f"| {eps} | {len(group)} | " + " | ".join(parts) + " |")
+    return lines
+
+
 def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[int, tuple[float, float]]) -> str:
     task = summary["task"]
     budget = BUDGETS[task]
@@ -381,6 +417,7 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
             f"| {name} | {len(row['seeds'])} | {row['skip_ratio']:.3f} +- {row['skip_ratio_std']:.3f} | "
             f"{row['normalised']:.2f} +- {row['normalised_std']:.2f} ({row['normalised_min']:.2f}) | {band} |"
         )
+    lines += rules_table(cells, scores)
     lines += ["", "At the fixed repeats' skip ratios (LazyPPO's frontier interpolated between its eps points):", ""]
     for c in summary["comparisons"]:
         lazy = (

@@ -191,3 +191,24 @@ def test_minatar_breakout_baseline_ships_with_its_settings_and_time_limit():
     assert record["score_mean"] > 10 * record["random_score"]
     result = evaluate_lazy_policy(ppo, eval_env(task, 0), n_eval_episodes=3, count_flops=False)
     assert result["mean_reward"] > 5 * record["random_score"]
+
+
+def test_frontier_tables_every_deploy_rule_of_the_same_models():
+    from benchmarks.frontier import rules_table
+
+    def cell(seed: int, mean_score: float, mode_score: float) -> dict:
+        deployed = {
+            "mode": {"score": mode_score, "skip_ratio": 0.50, "in_band": True},
+            "mean": {"score": mean_score, "skip_ratio": 0.52, "in_band": True},
+            "sample": {"score": 50.0, "skip_ratio": 0.40, "in_band": False},
+        }
+        sampled = {"score": 20.0, "skip_ratio": 0.5, "in_band": True}
+        return {"kind": "lazy", "eps": 0.5, "seed": seed, "default_rule": "mean", "rules": deployed, "sampled": sampled}
+
+    scores = {0: (100.0, 0.0), 1: (100.0, 0.0)}
+    lines = rules_table([cell(0, 60.0, 100.0), cell(1, 80.0, 90.0), {"kind": "repeat", "seed": 0}], scores)
+    row = [line for line in lines if line.startswith("| 0.5 |")]
+    assert row == ["| 0.5 | 2 | 0.95 / 0.500, 2/2 | 0.70 / 0.520, 2/2 | 0.50 / 0.400, 0/2 | 0.20 / 0.500, 2/2 |"]
+    assert "default: `mean`" in "\n".join(lines)
+    # cells from before the rules were recorded give no table
+    assert rules_table([{"kind": "lazy", "eps": 0.5, "seed": 0}], scores) == []
