@@ -33,8 +33,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from benchmarks.common import command_line, env_source, versions
-from sb3_lazyact import MinAtarCNN
+from benchmarks.common import command_line, env_source, minatar_cnn_policy_kwargs, versions
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 EVAL_EPISODES = 20
@@ -42,7 +41,7 @@ EVAL_EPISODES = 20
 # rl-zoo's 1M steps
 # MinAtar Breakout: the benchmark suite's paper-profile pre-training budget (3M steps, about 15 minutes on one core)
 BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 300_000, "LunarLander-v3": 1_000_000, "MinAtar/Breakout-v1": 3_000_000}
-# PPO settings of tasks rl-zoo has no entry for, in rl-zoo's format (benchmarks.suite.TASKS uses the same)
+# PPO settings of tasks rl-zoo has no entry for, in rl-zoo's format (benchmarks.suite.TASKS takes them from here)
 NOT_IN_ZOO: dict[str, dict[str, Any]] = {
     "MinAtar/Breakout-v1": dict(
         n_envs=8,
@@ -55,7 +54,7 @@ NOT_IN_ZOO: dict[str, dict[str, Any]] = {
         gamma=0.99,
         ent_coef=0.01,
         clip_range=0.2,
-        policy_kwargs=dict(features_extractor_class=MinAtarCNN, features_extractor_kwargs=dict(features_dim=128), net_arch=[]),
+        policy_kwargs=minatar_cnn_policy_kwargs(),
     )
 }
 # Random-policy scores (uniform actions, the same seeded episodes), for normalised scores

@@ -24,6 +24,19 @@ PACKAGES = (
 )
 
 
+# The MinAtar CNN of every MinAtar PPO, DQN and IMPALA run of the benchmarks (class, so imported lazily below)
+MINATAR_CNN_FEATURES_DIM = 128
+
+
+def minatar_cnn_policy_kwargs() -> dict[str, Any]:
+    """:return: ``policy_kwargs`` of the MinAtar CNN (:class:`sb3_lazyact.MinAtarCNN`, 128 features, no MLP)"""
+    from sb3_lazyact import MinAtarCNN
+
+    return dict(
+        features_extractor_class=MinAtarCNN, features_extractor_kwargs=dict(features_dim=MINATAR_CNN_FEATURES_DIM), net_arch=[]
+    )
+
+
 # Time limits of tasks whose env has none (MinAtar's episodes can run forever)
 MINATAR_MAX_EPISODE_STEPS = 10_000
 

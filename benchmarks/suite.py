@@ -44,9 +44,17 @@ from stable_baselines3.common.env_util import make_atari_env, make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecFrameStack
 
 from benchmarks import mappo_benchmark
-from benchmarks.common import RESULTS_DIR, per_step_ratio, update_readme, write_results
+from benchmarks.baselines import NOT_IN_ZOO, ppo_arguments
+from benchmarks.common import (
+    MINATAR_MAX_EPISODE_STEPS,
+    RESULTS_DIR,
+    minatar_cnn_policy_kwargs,
+    per_step_ratio,
+    update_readme,
+    write_results,
+)
 from benchmarks.tempo_cartpole import ZOO_CARTPOLE_DQN
-from sb3_lazyact import LazyPPO, MinAtarCNN, TempoDQN, evaluate_lazy_policy, make_lazy_atari_env, make_lazy_vec_env
+from sb3_lazyact import LazyPPO, TempoDQN, evaluate_lazy_policy, make_lazy_atari_env, make_lazy_vec_env
 from sb3_lazyact.quickstart import FINETUNE_KWARGS as CARTPOLE_FINETUNE_KWARGS
 from sb3_lazyact.quickstart import PRETRAIN_KWARGS as CARTPOLE_PRETRAIN_KWARGS
 
@@ -81,7 +89,7 @@ ZOO_DQN = dict(
     exploration_final_eps=0.1,
     policy_kwargs=dict(net_arch=[256, 256]),
 )
-MINATAR_CNN = dict(features_extractor_class=MinAtarCNN, features_extractor_kwargs=dict(features_dim=128), net_arch=[])
+MINATAR_CNN = minatar_cnn_policy_kwargs()
 
 TASKS: dict[str, dict[str, Any]] = {
     "CartPole-v1": dict(
@@ -103,18 +111,10 @@ TASKS: dict[str, dict[str, Any]] = {
         dqn_kwargs=ZOO_DQN,
     ),
     "MinAtar/Breakout-v1": dict(
-        n_envs=8,
-        env_kwargs=dict(max_episode_steps=10_000),  # MinAtar has no time limit
-        ppo_kwargs=dict(
-            n_steps=128,
-            batch_size=256,
-            n_epochs=4,
-            learning_rate=5e-4,
-            gae_lambda=0.95,
-            ent_coef=0.01,
-            clip_range=0.2,
-            policy_kwargs=MINATAR_CNN,
-        ),
+        n_envs=int(NOT_IN_ZOO["MinAtar/Breakout-v1"]["n_envs"]),
+        env_kwargs=dict(max_episode_steps=MINATAR_MAX_EPISODE_STEPS),  # MinAtar has no time limit
+        # the shipped baseline's settings (benchmarks.baselines: rl-zoo has no MinAtar entry)
+        ppo_kwargs=ppo_arguments(NOT_IN_ZOO["MinAtar/Breakout-v1"]),
         lazy_kwargs=dict(GENERIC_FINETUNE_KWARGS, n_steps=128, learning_rate=2.5e-4, ent_coef=0.01),
         dqn_kwargs=dict(
             ZOO_DQN, learning_rate=1e-4, batch_size=32, buffer_size=100_000, learning_starts=5_000, policy_kwargs=MINATAR_CNN
