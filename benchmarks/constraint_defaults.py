@@ -36,7 +36,7 @@ BAND_BELOW, BAND_ABOVE = 0.03, 0.10
 SKIP_RULES = ("mode", "mean", "sample")
 # Named sets of overrides: "defaults" is the package's defaults; "previous_defaults" those before the constraint
 # issue (heads only, P(k = 0) = 0.99 start, raw advantages, one-sided dual ascent of 0.05 per 100 gradient steps on
-# the sampled skip ratio, the mode of pi_k deployed); "faster_skip_head" a candidate default (see below)
+# the sampled skip ratio, the mode of pi_k deployed); "faster_skip_head" and "mode_rule" candidate defaults (below)
 VARIANTS: dict[str, dict[str, Any]] = {
     "defaults": {},
     "previous_defaults": dict(
@@ -52,6 +52,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     ),
     # candidate default for from_ppo: the skip head, the one head a conversion does not pre-train, at 5x the rate
     "faster_skip_head": dict(skip_lr_scale=5.0),
+    # candidate deploy rule: the mode of pi_k, which the multiplier then measures during training (alpha_measure
+    # "deployed"); models trained for the default rounded mean keep more of MinAtar's score under the mode
+    "mode_rule": dict(policy_kwargs=dict(deterministic_skip="mode")),
 }
 
 
