@@ -25,8 +25,9 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv
 
+from benchmarks.baselines import NOT_IN_ZOO, ppo_arguments
 from benchmarks.common import write_results
-from sb3_lazyact import LazyPPO, MinAtarCNN, make_lazy_vec_env, quantize_acting_policy
+from sb3_lazyact import LazyPPO, make_lazy_vec_env, quantize_acting_policy
 from sb3_lazyact.common.evaluation import count_inference_flops, evaluate_lazy_policy
 from sb3_lazyact.quickstart import FINETUNE_KWARGS as CARTPOLE_FINETUNE_KWARGS
 from sb3_lazyact.quickstart import PRETRAIN_KWARGS as CARTPOLE_PRETRAIN_KWARGS
@@ -77,19 +78,8 @@ TASKS: dict[str, dict[str, Any]] = {
         # MinAtar has no time limit; cap episodes so that a deterministic policy cannot loop forever
         env_kwargs=dict(max_episode_steps=10_000),
         ppo_timesteps=500_000,
-        ppo_kwargs=dict(
-            n_steps=128,
-            batch_size=256,
-            n_epochs=4,
-            learning_rate=5e-4,
-            gamma=0.99,
-            gae_lambda=0.95,
-            ent_coef=0.01,
-            clip_range=0.2,
-            policy_kwargs=dict(
-                features_extractor_class=MinAtarCNN, features_extractor_kwargs=dict(features_dim=128), net_arch=[]
-            ),
-        ),
+        # the shipped MinAtar baseline's PPO settings (benchmarks.baselines: rl-zoo has no MinAtar entry)
+        ppo_kwargs=ppo_arguments(NOT_IN_ZOO[CNN_TASK]),
         # the committed results use 150k (return 3.5 against the PPO's 5.1); 300k gave 5.6 at a skip ratio of 0.79
         # in a run whose output was not kept
         lazy_timesteps=150_000,

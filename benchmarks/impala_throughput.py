@@ -27,8 +27,7 @@ import numpy as np
 import ray
 import torch as th
 
-from benchmarks.common import RESULTS_DIR, make_minatar_breakout, write_results
-from sb3_lazyact import MinAtarCNN
+from benchmarks.common import RESULTS_DIR, env_source, minatar_cnn_policy_kwargs, write_results
 from sb3_lazyact.common.lagrangian import skip_ratio
 from sb3_lazyact.impala import LazyIMPALA
 
@@ -47,13 +46,8 @@ SEED = 0
 
 def make_model(task: str, target: float, quantize: bool, n_actors: int) -> LazyIMPALA:
     """An untrained LazyIMPALA whose actors generate experience for ``task`` at ``target``."""
-    env: Any = task
-    policy_kwargs = None
-    if task.startswith("MinAtar/"):
-        env = make_minatar_breakout
-        policy_kwargs = dict(
-            features_extractor_class=MinAtarCNN, features_extractor_kwargs=dict(features_dim=128), net_arch=[]
-        )
+    env = env_source(task)
+    policy_kwargs = minatar_cnn_policy_kwargs() if task.startswith("MinAtar/") else None
     return LazyIMPALA(
         "MlpPolicy" if policy_kwargs is None else "CnnPolicy",
         env,
