@@ -30,7 +30,13 @@ MAX_SKIP = 9
 # Fine-tuning budgets (primitive steps). MinAtar Breakout: a third of its baseline's 3M steps of pre-training; any skipping
 # at all first drops its PPO from 14.8 to about 1 (the converted start, or a repeat of 2), and at 300k (commit cf8783a)
 # LazyPPO had won back only 0.61 of the score at eps 0.5
-BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 150_000, "LunarLander-v3": 200_000, "MinAtar/Breakout-v1": 1_000_000}
+BUDGETS = {
+    "CartPole-v1": 100_000,
+    "Acrobot-v1": 150_000,
+    "LunarLander-v3": 200_000,
+    "MinAtar/Breakout-v1": 1_000_000,
+    "Pendulum-v1": 100_000,
+}
 EVAL_EPISODES = 10
 BAND_BELOW, BAND_ABOVE = 0.03, 0.10
 SKIP_RULES = ("mode", "mean", "sample")
@@ -55,6 +61,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # candidate deploy rule: the mode of pi_k, which the multiplier then measures during training (alpha_measure
     # "deployed"); models trained for the default rounded mean keep more of MinAtar's score under the mode
     "mode_rule": dict(policy_kwargs=dict(deterministic_skip="mode")),
+    # candidate measure (LazyMAPPO's default): the deployed ratio at the training states plus its running offset to
+    # episodes the deployed policy plays itself, on 10 % of the steps trained
+    "calibrated": dict(alpha_measure="calibrated"),
 }
 
 

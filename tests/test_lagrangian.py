@@ -241,16 +241,12 @@ def test_deployed_measure_reads_the_deployed_skip_lengths():
     measures = r"\('sampled', 'deployed', 'evaluation', 'calibrated'\)"
     with pytest.raises(ValueError, match=rf"alpha_measure must be one of {measures}, got 'mode'"):
         LagrangianCallback(target_skip_ratio=0.5, measure="mode")
-    # "evaluation" needs an algorithm that plays evaluation episodes for the multiplier: LazyPPO refuses it
+    # "evaluation" needs an algorithm that plays evaluation episodes for the multiplier: a check that lists only the
+    # rollout measures refuses it
+    from sb3_lazyact.common.lagrangian import check_skip_ratio_measure
+
     with pytest.raises(ValueError, match=r"one of \('sampled', 'deployed'\), got 'evaluation'.*LazyMAPPO"):
-        LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, alpha_measure="evaluation")
-    with pytest.raises(ValueError, match=r"got 'evaluation'"):
-        LazyPPO(
-            "MlpPolicy",
-            "CartPole-v1",
-            target_skip_ratio=0.5,
-            lagrangian_callback=LagrangianCallback(target_skip_ratio=0.5, measure="evaluation"),
-        )
+        check_skip_ratio_measure("evaluation")
     # in LazyPPO (the default measure): the maximum-entropy start at 0.8 has E[k] = 4, so the deployed policy
     # ("mean" rule) skips 4 of 5 states; with the mode rule its mode is k = 0 and it skips none
     for rule, steps_per_decision in (("mean", 5), ("mode", 1)):
@@ -312,3 +308,126 @@ def test_calibrated_measure_adds_the_running_offset_of_the_evaluations_to_the_de
     old = LagrangianCallback(target_skip_ratio=0.4)
     old.__setstate__(state)
     assert (old.measure_offset, old.n_offset_measurements) == (None, 0)
+
+
+def _hand_built_lazy_env():
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_lazyact import LazyActWrapper
+
+    return DummyVecEnv([lambda: LazyActWrapper(Monitor(gym.make("CartPole-v1")), max_skip=4)])
+
+
+@pytest.mark.parametrize("measure", ["evaluation", "calibrated"])
+def test_lazy_ppo_plays_the_deployed_policy_on_a_tenth_of_the_steps_for_the_evaluation_measures(measure):
+    from sb3_lazyact import LazyPPO
+    from sb3_lazyact.common.training import EVAL_STEP_FRACTION
+
+    model = LazyPPO(
+        "MlpPolicy", "CartPole-v1", max_skip=4, target_skip_ratio=0.5, alpha_measure=measure, n_steps=64, batch_size=64, seed=0
+    )
+    played = []
+    original = model._play_deployed_episodes
+
+    def counting(n_episodes, seed):
+        result = original(n_episodes, seed)
+        assert len(result["episode_lengths"]) == n_episodes and result["steps"] == sum(result["episode_lengths"])
+        assert model.lagrangian_callback.measure == measure  # before the adjustment that closes the rollout
+        played.append((model.num_timesteps, seed, n_episodes, sum(result["episode_lengths"])))
+        return result
+
+    model._play_deployed_episodes = counting
+    model.learn(4000)
+    callback = model.lagrangian_callback
+    # nothing before the first train(); then as many whole episodes as a tenth of the steps trained holds
+    assert played and played[0][0] > 0
+    assert all(n_episodes >= 1 for _, _, n_episodes, _ in played)
+    spent = sum(steps for *_, steps in played)
+    assert spent <= EVAL_STEP_FRACTION * model.num_timesteps + max(steps / n for *_, n, steps in played)
+    # the budget accrues at every check (also those that hold less than an episode) and pays for what was played
+    assert played[-1][0] <= model._eval_budget_timesteps <= model.num_timesteps
+    assert model._eval_step_budget == pytest.approx(EVAL_STEP_FRACTION * model._eval_budget_timesteps - spent)
+    assert len({seed for _, seed, _, _ in played}) == len(played)  # seeded from seed and num_timesteps
+    if measure == "calibrated":
+        assert callback.n_offset_measurements == len(played) and callback.measure_offset is not None
+    else:
+        assert callback.measure_offset is None and callback.n_adjustments > 0
+
+
+def test_the_evaluation_measures_need_an_env_that_can_be_copied():
+    import gymnasium as gym
+
+    from sb3_lazyact import LazyPPO
+
+    with pytest.raises(ValueError, match=r"alpha_measure='calibrated' plays episodes.*DummyVecEnv.*alpha_eval_env="):
+        LazyPPO("MlpPolicy", _hand_built_lazy_env(), max_skip=4, target_skip_ratio=0.5, alpha_measure="calibrated")
+    # the deployed measure does not need one
+    LazyPPO("MlpPolicy", _hand_built_lazy_env(), max_skip=4, target_skip_ratio=0.5)
+    with pytest.raises(TypeError, match=r"alpha_eval_env must be an env id, a function .*got int"):
+        LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, alpha_measure="calibrated", alpha_eval_env=3)
+    with pytest.raises(ValueError, match=r"alpha_eval_episodes .*got 0"):
+        LazyPPO("MlpPolicy", "CartPole-v1", target_skip_ratio=0.5, alpha_measure="calibrated", alpha_eval_episodes=0)
+    # an env id or a function returning the raw env, for a VecEnv that does not say how to copy its env
+    for source in ("CartPole-v1", lambda: gym.make("CartPole-v1")):
+        model = LazyPPO(
+            "MlpPolicy",
+            _hand_built_lazy_env(),
+            max_skip=4,
+            target_skip_ratio=0.5,
+            alpha_measure="calibrated",
+            alpha_eval_env=source,
+            alpha_eval_episodes=2,
+            n_steps=64,
+            batch_size=64,
+        )
+        model.learn(200)
+        assert model.lagrangian_callback.n_offset_measurements >= 1
+
+
+def test_make_lazy_vec_env_records_how_to_build_its_raw_env():
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sb3_lazyact import LazyActWrapper, make_lazy_vec_env
+    from sb3_lazyact.common.env_util import evaluation_env_maker
+
+    env = make_lazy_vec_env("CartPole-v1", n_envs=2, max_skip=3, frame_stack=2)
+    maker = evaluation_env_maker(VecNormalize(env, norm_reward=False))  # through VecEnv wrappers
+    assert maker is not None
+    raw = maker(seed=5)
+    assert raw.num_envs == 1 and raw.observation_space == env.observation_space  # the same wrappers (frame stack)
+    assert raw.env_is_wrapped(Monitor) == [True] and raw.env_is_wrapped(LazyActWrapper) == [False]
+    assert evaluation_env_maker(_hand_built_lazy_env()) is None
+
+
+def test_the_calibrated_measure_survives_save_and_load(tmp_path):
+    from sb3_lazyact import LazyPPO, make_lazy_vec_env
+
+    model = LazyPPO(
+        "MlpPolicy",
+        make_lazy_vec_env("CartPole-v1", n_envs=2, max_skip=4),
+        max_skip=4,
+        target_skip_ratio=0.5,
+        alpha_measure="calibrated",
+        n_steps=64,
+        batch_size=64,
+        seed=1,
+    )
+    model.learn(1500)
+    callback = model.lagrangian_callback
+    saved = (callback.measure_offset, callback.n_offset_measurements, model._eval_step_budget, model._eval_episode_length)
+    assert saved[1] >= 1
+    model.save(tmp_path / "model.zip")
+    loaded = LazyPPO.load(tmp_path / "model.zip", env=make_lazy_vec_env("CartPole-v1", n_envs=2, max_skip=4))
+    restored = loaded.lagrangian_callback
+    assert restored.measure == "calibrated"
+    budget = (loaded._eval_step_budget, loaded._eval_episode_length)
+    assert (restored.measure_offset, restored.n_offset_measurements, *budget) == saved
+    loaded.learn(4000, reset_num_timesteps=False)
+    assert loaded.lagrangian_callback.n_offset_measurements > saved[1]
+    # the evaluation env is not saved (as the env is not): a model loaded onto an env that cannot be copied says so
+    hand_built = LazyPPO.load(tmp_path / "model.zip", env=_hand_built_lazy_env())
+    with pytest.raises(ValueError, match=r"alpha_eval_env="):
+        hand_built.learn(100, reset_num_timesteps=False)

@@ -256,7 +256,7 @@ def test_the_evaluation_measure_drives_every_adjustment(monkeypatch):
 
     def fake_evaluation(model, env_fn, n_eval_episodes, seed, count_flops):
         calls.append((n_eval_episodes, seed))
-        return {"inferences": 3, "agent_steps": 10, "skip_ratio": 0.7, "mean_reward": 0.0}
+        return {"inferences": 3, "agent_steps": 10, "steps": 10, "skip_ratio": 0.7, "mean_reward": 0.0}
 
     monkeypatch.setattr(evaluation_module, "evaluate_lazy_mappo", fake_evaluation)
     model = make_model(
@@ -283,7 +283,9 @@ def test_the_calibrated_measure_corrects_the_training_states_deployed_ratio_by_t
     def fake_evaluation(model, env_fn, n_eval_episodes, seed, count_flops):
         calls.append(n_eval_episodes)
         # deployed episodes skip 0.2 of their states
-        return dict(inferences=8, agent_steps=10, skip_ratio=0.2, mean_reward=0.0, episode_lengths=[10], mean_length=10.0)
+        return dict(
+            inferences=8, agent_steps=10, steps=10, skip_ratio=0.2, mean_reward=0.0, episode_lengths=[10], mean_length=10.0
+        )
 
     monkeypatch.setattr(evaluation_module, "evaluate_lazy_mappo", fake_evaluation)
     model = make_model(
@@ -319,6 +321,7 @@ def test_the_default_evaluation_budget_is_a_tenth_of_the_steps_trained(monkeypat
         return {
             "inferences": 3 * n_eval_episodes,
             "agent_steps": 10 * n_eval_episodes,
+            "steps": 10 * n_eval_episodes,
             "skip_ratio": 0.7,
             "mean_reward": 0.0,
             "episode_lengths": [5] * n_eval_episodes,

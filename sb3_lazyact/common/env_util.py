@@ -2,6 +2,7 @@
 
 import os
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -9,9 +10,13 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecEnvWrapper
 
 from sb3_lazyact.common.wrappers import LazyActWrapper, check_gamma, check_max_skip
+
+# The attribute under which make_lazy_vec_env records, on the VecEnv it builds, how to build one more env like its envs
+# without the LazyActWrapper (the raw env the deployed policy runs on; see evaluation_env_maker)
+EVALUATION_ENV_ATTRIBUTE = "lazyact_evaluation_env_maker"
 
 
 def stack_frames_last_axis(env: gym.Env, n_stack: int) -> gym.Env:
@@ -146,11 +151,12 @@ def make_lazy_vec_env(
     :param frame_stack: Number of frames to stack inside each env
     :param lazy_wrapper: False builds the same envs without the LazyActWrapper (for deployment and
         for evaluating a plain PPO on identical preprocessing)
-    :return: The VecEnv
+    :return: The VecEnv. It records how to build one more env like its own, without the LazyActWrapper
+        (:func:`evaluation_env_maker`), for the evaluation episodes of ``alpha_measure="calibrated"``
     """
     if monitor_dir is not None:
         os.makedirs(monitor_dir, exist_ok=True)
-    return make_vec_env(
+    vec_env = make_vec_env(
         env_id,
         n_envs=n_envs,
         seed=seed,
@@ -171,6 +177,51 @@ def make_lazy_vec_env(
         vec_env_kwargs=vec_env_kwargs,
         monitor_kwargs=monitor_kwargs,
     )
+    maker = partial(
+        make_lazy_vec_env,
+        env_id,
+        n_envs=1,
+        max_skip=max_skip,
+        gamma=gamma,
+        wrapper_class=wrapper_class,
+        env_kwargs=env_kwargs,
+        monitor_kwargs=monitor_kwargs,
+        wrapper_kwargs=wrapper_kwargs,
+        atari=atari,
+        atari_wrapper_kwargs=atari_wrapper_kwargs,
+        frame_stack=frame_stack,
+        lazy_wrapper=False,
+    )
+    setattr(vec_env, EVALUATION_ENV_ATTRIBUTE, maker)
+    return vec_env
+
+
+def record_evaluation_env_maker(vec_env: VecEnv, maker: Callable[..., VecEnv]) -> VecEnv:
+    """
+    Record on ``vec_env`` how to build one more of its envs without the LazyActWrapper (see
+    :func:`evaluation_env_maker`).
+
+    :param vec_env: The LazyAct VecEnv
+    :param maker: A function ``maker(seed=...)`` returning a one-env VecEnv of the raw env
+    :return: ``vec_env``
+    """
+    setattr(vec_env, EVALUATION_ENV_ATTRIBUTE, maker)
+    return vec_env
+
+
+def evaluation_env_maker(env: VecEnv | None) -> Callable[..., VecEnv] | None:
+    """
+    How to build a new copy of a LazyAct VecEnv's env without its LazyActWrapper, where the VecEnv says so: those
+    built by :func:`make_lazy_vec_env` (and LazyPPO from an env id) do, through any ``VecEnvWrapper`` (e.g. a
+    ``VecNormalize``) around them.
+
+    :param env: A VecEnv, or None
+    :return: A function ``maker(seed=...)`` returning a one-env VecEnv of the raw env (``Monitor`` and the same
+        wrappers inside), or None where the VecEnv does not record one
+    """
+    while isinstance(env, VecEnvWrapper):
+        env = env.venv
+    return getattr(env, EVALUATION_ENV_ATTRIBUTE, None) if env is not None else None
 
 
 def make_lazy_atari_env(env_id: str | Callable[..., gym.Env], n_envs: int = 1, frame_stack: int = 4, **kwargs: Any) -> VecEnv:

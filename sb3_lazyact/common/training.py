@@ -12,7 +12,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 from torch import nn
 
-from sb3_lazyact.common.lagrangian import LagrangianCallback, skip_ratio
+from sb3_lazyact.common.lagrangian import EVALUATION_SKIP_RATIO_MEASURES, LagrangianCallback, skip_ratio
 from sb3_lazyact.common.losses import LossCoefficients
 
 SelfLazyAlgorithm = TypeVar("SelfLazyAlgorithm", bound="LazyAlgorithmMixin")
@@ -41,6 +41,10 @@ ON_POLICY_ARGUMENTS = (
 # does not store them; PPO stores the first four itself)
 LAZY_PPO_SETTINGS = ("batch_size", "n_epochs", "clip_range", "normalize_advantage", "skip_ent_coef", "cost_vf_coef")
 
+
+# alpha_measure="evaluation" or "calibrated" with alpha_eval_episodes=None: the deployed policy plays its evaluation
+# episodes on a budget of this fraction of the primitive steps trained
+EVAL_STEP_FRACTION = 0.1
 
 # Settings whose default changed, with the value a model saved before they existed was trained with. Both
 # changed in one release: a file with ``lagrangian_scale`` was saved after it, so a policy_kwargs without
@@ -235,6 +239,8 @@ class LazyAlgorithmMixin:
     clip_range: Any
     _num_decisions: int
     _n_gradient_steps: int
+    num_timesteps: int
+    seed: int | None
 
     def _init_lazy_settings(self, arguments: Mapping[str, Any]) -> None:
         """
@@ -248,6 +254,82 @@ class LazyAlgorithmMixin:
             setattr(self, name, value)
         self._num_decisions = 0
         self._n_gradient_steps = 0
+
+    def _init_evaluation_budget(self, alpha_eval_episodes: int | None) -> None:
+        """
+        Start the budget of the evaluation episodes that ``alpha_measure="evaluation"`` and ``"calibrated"`` play (see
+        :meth:`_measure_deployed_episodes`): ``EVAL_STEP_FRACTION`` of the primitive steps trained, or
+        ``alpha_eval_episodes`` per adjustment. The budget and the last episode length measured are saved with the model.
+
+        :param alpha_eval_episodes: Episodes per adjustment, or None for the budget
+        """
+        self.alpha_eval_episodes = alpha_eval_episodes
+        self._eval_step_budget = 0.0
+        self._eval_budget_timesteps = 0
+        self._eval_episode_length: float | None = None
+
+    def _check_evaluation_env(self) -> None:
+        """
+        Called by :meth:`learn` before training: an algorithm whose evaluation episodes need an env it may lack raises
+        here (a ``ValueError`` naming what to pass) instead of at the first adjustment. Nothing by default.
+        """
+
+    def _play_deployed_episodes(self, n_episodes: int, seed: int) -> dict[str, Any]:
+        """
+        Play ``n_episodes`` episodes with the deployed policy (deterministic) in a new copy of the training env.
+
+        :param n_episodes: Episodes to play
+        :param seed: Seed of their resets
+        :return: ``evaluate_lazy_policy``'s result with the episode lengths (``inferences``, ``steps``,
+            ``skip_ratio``, ``mean_reward``, ``mean_length``, ``episode_lengths``)
+        """
+        raise NotImplementedError(f"{type(self).__name__} plays no evaluation episodes")
+
+    def _measure_deployed_policy_if_due(self) -> None:
+        """
+        Before the multiplier's next adjustment: measure the deployed policy on evaluation episodes where the measure
+        asks for them, the target is above 0 (at 0 alpha stays 0) and the policy trained since the last adjustment.
+        """
+        callback = self.lagrangian_callback
+        if (
+            callback.measure in EVALUATION_SKIP_RATIO_MEASURES
+            and callback.target_skip_ratio > 0.0
+            and self._n_gradient_steps > callback.previous_gradient_steps
+        ):
+            self._measure_deployed_episodes()
+
+    def _measure_deployed_episodes(self) -> None:
+        """
+        Play episodes with the deployed policy (:meth:`_play_deployed_episodes`) and feed their decisions to the
+        multiplier (``alpha_measure="evaluation"``: into its window; ``"calibrated"``: into its offset, see
+        :meth:`sb3_lazyact.LagrangianCallback.record_evaluation`): ``alpha_eval_episodes`` of them, or as many as the
+        evaluation budget holds (``EVAL_STEP_FRACTION`` of the primitive steps trained since the last evaluation plus
+        what is left over, in episodes of the length last measured; one at first; none if it holds less than one
+        episode, and then alpha waits for a later rollout). The resets are seeded from ``seed`` and ``num_timesteps``.
+        """
+        n_episodes = self.alpha_eval_episodes
+        if n_episodes is None:
+            # steps trained since the last check (learn(reset_num_timesteps=True) restarts the count at 0)
+            trained = self.num_timesteps - self._eval_budget_timesteps
+            if trained < 0:
+                trained = self.num_timesteps
+            self._eval_step_budget += EVAL_STEP_FRACTION * trained
+            self._eval_budget_timesteps = self.num_timesteps
+            length = self._eval_episode_length
+            n_episodes = 1 if length is None else int(self._eval_step_budget // length)
+            if n_episodes < 1:
+                return
+        seed = ((0 if self.seed is None else int(self.seed)) * 1_000_003 + int(self.num_timesteps)) % 2**31
+        result = self._play_deployed_episodes(n_episodes, seed)
+        if self.alpha_eval_episodes is None:
+            self._eval_step_budget -= float(np.sum(result["episode_lengths"]))
+            self._eval_episode_length = float(result["mean_length"])
+        self.lagrangian_callback.record_evaluation(result["inferences"], result["steps"])
+        logger = self.logger  # type: ignore[attr-defined]
+        if self.lagrangian_callback.measure_offset is not None:
+            logger.record("lazyact/measure_offset", self.lagrangian_callback.measure_offset)
+        logger.record("lazyact/eval_skip_ratio", result["skip_ratio"])
+        logger.record("lazyact/eval_ep_rew_mean", result["mean_reward"])
 
     @property
     def alpha(self) -> float:
@@ -333,6 +415,7 @@ class LazyAlgorithmMixin:
         :param progress_bar: Show SB3's progress bar (tqdm and rich), in primitive steps
         :return: self
         """
+        self._check_evaluation_env()
         if reset_num_timesteps:  # the decision count restarts with SB3's step count
             self._num_decisions = 0
         return super().learn(  # type: ignore[misc]

@@ -77,9 +77,6 @@ INHERITED_ARGUMENTS = (
 # LazyMAPPO's default rollout in primitive steps per agent of each env copy: n_steps defaults to it converted to
 # decisions at the target (decisions_per_rollout), as LazyPPO's default n_steps is SB3 PPO's
 MAPPO_N_STEPS = 128
-# alpha_measure="evaluation" or "calibrated" with alpha_eval_episodes=None: evaluation episodes are played on a budget of this
-# fraction of the primitive steps trained
-EVAL_STEP_FRACTION = 0.1
 
 # What a LazyMAPPO zip restores besides the constructor arguments and the weights: the counters and statistics
 RESTORED_STATE = (
@@ -285,8 +282,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         (default): ``"calibrated"``, or ``"deployed"`` where ``env_fn`` is a SuperSuit vectorised env (an instance,
         of which no new copy can be made)
     :param alpha_eval_episodes: Episodes played before each adjustment with ``alpha_measure="evaluation"`` or
-        ``"calibrated"``; None (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %) of the primitive
-        steps trained, whatever the episode length: the budget accumulates over rollouts, and the first check after a
+        ``"calibrated"``; None (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %,
+        :mod:`sb3_lazyact.common.training`) of the primitive steps trained, whatever the episode length: the
+        budget accumulates over rollouts, and the first check after a
         ``train()`` plays as many whole episodes as it holds (their length estimated by the previous evaluation; 1
         episode the first time), so alpha is adjusted once per rollout on short episodes (3.2 of simple_spread's
         25-step episodes per rollout of 8 x 100 steps, on average) and once per several rollouts on long ones.
@@ -423,12 +421,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             measure=alpha_measure,
             allowed_measures=SKIP_RATIO_MEASURES,
         )
-        self.alpha_eval_episodes = alpha_eval_episodes
-        # the evaluation budget (primitive steps, EVAL_STEP_FRACTION of those trained) and the episode length the last
-        # evaluation measured (None: none yet)
-        self._eval_step_budget = 0.0
-        self._eval_budget_timesteps = 0
-        self._eval_episode_length: float | None = None
+        self._init_evaluation_budget(alpha_eval_episodes)
         self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
         policy_kwargs = default_skip_initialisation(policy_kwargs, target_skip_ratio)
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
@@ -745,38 +738,19 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         # (with "evaluation" it measures evaluation episodes instead: _measure_deployed_episodes)
         self.lagrangian_callback.record_decisions([pending.steps], [pending.deployed_skip])
 
-    def _measure_deployed_episodes(self) -> None:
+    def _play_deployed_episodes(self, n_episodes: int, seed: int) -> dict[str, Any]:
         """
-        Play episodes with the deployed policy (deterministic, per-agent action queues) in a new copy of ``env_fn()``
-        and feed their decisions to the multiplier (``alpha_measure="evaluation"``: into its window; ``"calibrated"``:
-        into its offset, see :meth:`sb3_lazyact.LagrangianCallback.record_evaluation`): ``alpha_eval_episodes`` of
-        them, or as many as the evaluation budget holds (see ``alpha_eval_episodes``; none if it holds less than one
-        episode, and then alpha waits for a later rollout).
+        Play episodes with the deployed policy (deterministic, per-agent action queues) in a new copy of ``env_fn()``,
+        as :func:`sb3_lazyact.mappo.evaluate_lazy_mappo` does (the multiplier's evaluation, see
+        :meth:`~sb3_lazyact.common.training.LazyAlgorithmMixin._measure_deployed_episodes`).
+
+        :param n_episodes: Episodes to play
+        :param seed: Seed of their resets
+        :return: ``evaluate_lazy_mappo``'s result
         """
         from sb3_lazyact.mappo.evaluation import evaluate_lazy_mappo  # it imports this module
 
-        n_episodes = self.alpha_eval_episodes
-        if n_episodes is None:
-            # steps trained since the last check (learn(reset_num_timesteps=True) restarts the count at 0)
-            trained = self.num_timesteps - self._eval_budget_timesteps
-            if trained < 0:
-                trained = self.num_timesteps
-            self._eval_step_budget += EVAL_STEP_FRACTION * trained
-            self._eval_budget_timesteps = self.num_timesteps
-            length = self._eval_episode_length
-            n_episodes = 1 if length is None else int(self._eval_step_budget // length)
-            if n_episodes < 1:
-                return
-        seed = ((0 if self.seed is None else int(self.seed)) * 1_000_003 + int(self.num_timesteps)) % 2**31
-        result = evaluate_lazy_mappo(self, self.env_fn, n_eval_episodes=n_episodes, seed=seed, count_flops=False)
-        if self.alpha_eval_episodes is None:
-            self._eval_step_budget -= float(np.sum(result["episode_lengths"]))
-            self._eval_episode_length = float(result["mean_length"])
-        self.lagrangian_callback.record_evaluation(result["inferences"], result["agent_steps"])
-        if self.lagrangian_callback.measure_offset is not None:
-            self.logger.record("lazyact/measure_offset", self.lagrangian_callback.measure_offset)
-        self.logger.record("lazyact/eval_skip_ratio", result["skip_ratio"])
-        self.logger.record("lazyact/eval_ep_rew_mean", result["mean_reward"])
+        return evaluate_lazy_mappo(self, self.env_fn, n_eval_episodes=n_episodes, seed=seed, count_flops=False)
 
     def _decide(self) -> int:
         """
@@ -974,13 +948,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if self._needs_reset:
             self._reset_all()
         self.rollout_buffer.reset()
-        if (
-            self.lagrangian_callback.measure in EVALUATION_SKIP_RATIO_MEASURES
-            and self.target_skip_ratio > 0.0
-            and self._n_gradient_steps > self.lagrangian_callback.previous_gradient_steps
-        ):
-            # the policy trained since the last check: measure the new one (at target 0 alpha stays 0: nothing to play)
-            self._measure_deployed_episodes()
+        self._measure_deployed_policy_if_due()
         self.lagrangian_callback.maybe_update(self._n_gradient_steps)
         self.logger.record("lazyact/alpha", self.alpha)
         self.policy.set_training_mode(False)

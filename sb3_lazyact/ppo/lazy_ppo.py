@@ -5,6 +5,8 @@ import os
 import pickle
 import warnings
 import zipfile
+from collections.abc import Callable
+from functools import partial
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -24,7 +26,7 @@ from stable_baselines3.common.callbacks import (
     CallbackList,
     EvalCallback,
 )
-from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.env_util import is_wrapped, make_vec_env
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import (
@@ -40,7 +42,15 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack,
 
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
 from sb3_lazyact.common.distributions import split_composite_space
-from sb3_lazyact.common.lagrangian import LagrangianCallback, check_target_skip_ratio, resolve_lagrangian_callback
+from sb3_lazyact.common.env_util import evaluation_env_maker, make_lazy_vec_env, record_evaluation_env_maker
+from sb3_lazyact.common.evaluation import evaluate_lazy_policy
+from sb3_lazyact.common.lagrangian import (
+    EVALUATION_SKIP_RATIO_MEASURES,
+    SKIP_RATIO_MEASURES,
+    LagrangianCallback,
+    check_target_skip_ratio,
+    resolve_lagrangian_callback,
+)
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import action_mask_size, get_action_masks, is_masking_supported
 from sb3_lazyact.common.policies import LazyActorCriticPolicy, default_skip_initialisation
@@ -152,8 +162,22 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param skip_ratio_tolerance: Hold the skip ratio in ``[eps, eps + skip_ratio_tolerance]``, with one multiplier per
         edge (see :class:`sb3_lazyact.LagrangianCallback`): above the band alpha goes negative and skipping costs
         reward (None: the one-sided constraint ``SR >= eps``)
-    :param alpha_measure: The skip ratio the multiplier acts on: ``"sampled"`` (the training policy's) or
-        ``"deployed"`` (that of the deterministic policy's skip lengths at the same decision states)
+    :param alpha_measure: The skip ratio the multiplier acts on: ``"sampled"`` (the training policy's),
+        ``"deployed"`` (that of the deterministic policy's skip lengths at the same decision states), ``"evaluation"``
+        (that of episodes played by the deployed policy itself in a new copy of the env, see ``alpha_eval_env``) or
+        ``"calibrated"`` (``"deployed"`` plus the running offset between the two, as LazyMAPPO's default; see
+        :class:`sb3_lazyact.LagrangianCallback`). The deployed policy reaches its own states, which the sampled one
+        does not: where skipping is easier there (a pendulum held upright), ``"deployed"`` underestimates the
+        deployed ratio
+    :param alpha_eval_env: Where ``"evaluation"`` and ``"calibrated"`` play their episodes: an env id or a function
+        returning a new raw gymnasium env (no LazyActWrapper; ``Monitor`` is added). None (default): a new copy of the
+        training env's env where it records how to build one (a VecEnv built by
+        :func:`sb3_lazyact.make_lazy_vec_env`, or an env id given as ``env``). Not saved with the model (as the env
+        is not): pass it again to ``load`` where it is needed
+    :param alpha_eval_episodes: Episodes played before each adjustment with ``"evaluation"`` or ``"calibrated"``;
+        None (default) plays them on a budget of ``EVAL_STEP_FRACTION`` (10 %, :mod:`sb3_lazyact.common.training`)
+        of the primitive steps trained, in whole episodes of the length last measured. The resets are seeded from
+        ``seed`` and ``num_timesteps``
     :param cost_type: ``"ratio"``: cost per decision ``1 - (1 - eps) * n`` (zero on average exactly at the
         target, neutral to episode length); ``"constant"``: 1 per decision (the authors' form)
     :param cost_horizon: ``"discounted"``: the cost critic sums future decision costs with ``gamma^n``, like the
@@ -207,6 +231,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         alpha_per_rollout: bool = True,
         skip_ratio_tolerance: float | None = 0.05,
         alpha_measure: str = "deployed",
+        alpha_eval_env: str | Callable[[], gym.Env] | None = None,
+        alpha_eval_episodes: int | None = None,
         cost_type: str = "ratio",
         cost_horizon: str = "myopic",
         lagrangian_callback: LagrangianCallback | None = None,
@@ -272,7 +298,16 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             per_rollout=alpha_per_rollout,
             tolerance=skip_ratio_tolerance,
             measure=alpha_measure,
+            allowed_measures=SKIP_RATIO_MEASURES,
         )
+        if alpha_eval_env is not None and not isinstance(alpha_eval_env, str) and not callable(alpha_eval_env):
+            raise TypeError(
+                "alpha_eval_env must be an env id, a function returning a gymnasium env, or None, "
+                f"got {type(alpha_eval_env).__name__}"
+            )
+        if alpha_eval_episodes is not None:
+            check_int_at_least("alpha_eval_episodes", alpha_eval_episodes, 1, "evaluation episodes per adjustment, or None")
+        self.alpha_eval_env = alpha_eval_env
         default_n_steps, default_batch_size = decisions_at_target(
             SB3_PPO_N_STEPS, SB3_PPO_BATCH_SIZE, lagrangian_callback.target_skip_ratio
         )
@@ -303,6 +338,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             **on_policy_arguments(locals()),
         )
         self._init_lazy_settings(locals())
+        self._init_evaluation_budget(alpha_eval_episodes)
+        if self.env is not None:
+            self._check_evaluation_env()
         self.clip_range_vf = clip_range_vf
         self.target_kl = target_kl
         if self.env is not None:
@@ -327,6 +365,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         :param gamma: Expected discount inside a decision
         :return: A VecEnv ready for LazyPPO
         """
+        env_id = env if isinstance(env, str) else None
         if isinstance(env, str):
             env = gym.make(env)
         if not isinstance(env, VecEnv):
@@ -338,6 +377,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 env = LazyActWrapper(env, max_skip=max_skip, gamma=gamma)
             wrapped_env = env
             env = DummyVecEnv([lambda: wrapped_env])
+            if env_id is not None:
+                maker = partial(make_lazy_vec_env, env_id, n_envs=1, max_skip=max_skip, gamma=gamma, lazy_wrapper=False)
+                record_evaluation_env_maker(env, maker)
         LazyPPO.check_lazy_vec_env(env, max_skip, gamma)
         return env
 
@@ -407,6 +449,52 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 "LazyActWrapper(Monitor(ActionMasker(env, mask_fn)), max_skip=..., gamma=...), e.g. "
                 "make_lazy_vec_env(env_id, ..., wrapper_class=ActionMasker, wrapper_kwargs=dict(action_mask_fn=mask_fn))"
             )
+
+    def _check_evaluation_env(self) -> None:
+        """
+        :raises ValueError: where the multiplier's measure plays evaluation episodes and there is no env to play them in
+        """
+        if self.lagrangian_callback.measure not in EVALUATION_SKIP_RATIO_MEASURES:
+            return
+        if self.alpha_eval_env is None and evaluation_env_maker(self.env) is None:
+            raise ValueError(
+                f"alpha_measure={self.lagrangian_callback.measure!r} plays episodes of the deployed policy in a new copy "
+                f"of the env, and the env (a {type(self.env).__name__}) does not say how to build one: pass "
+                "alpha_eval_env=<env id or a function returning the raw gymnasium env>, or build the env with "
+                "sb3_lazyact.make_lazy_vec_env"
+            )
+
+    def _evaluation_vec_env(self, seed: int) -> VecEnv:
+        """
+        :param seed: Seed of the env's resets
+        :return: A new one-env VecEnv of the raw env (no LazyActWrapper) for the multiplier's evaluation episodes
+        """
+        if self.alpha_eval_env is not None:
+            return make_vec_env(self.alpha_eval_env, n_envs=1, seed=seed)
+        self._check_evaluation_env()
+        maker = evaluation_env_maker(self.env)
+        assert maker is not None
+        return maker(seed=seed)
+
+    def _play_deployed_episodes(self, n_episodes: int, seed: int) -> dict[str, Any]:
+        """
+        Play episodes with the deployed policy in a new copy of the env (see ``alpha_eval_env``), with
+        :func:`sb3_lazyact.evaluate_lazy_policy` (the observation normalisation of a ``VecNormalize`` training env
+        applied, frozen).
+
+        :param n_episodes: Episodes to play
+        :param seed: Seed of their resets
+        :return: ``evaluate_lazy_policy``'s result, with the episode lengths
+        """
+        env = self._evaluation_vec_env(seed)
+        try:
+            return evaluate_lazy_policy(self, env, n_eval_episodes=n_episodes, count_flops=False, return_episode_rewards=True)
+        finally:
+            env.close()
+
+    def _excluded_save_params(self) -> list[str]:
+        # the evaluation env, like the training env, is not saved
+        return [*super()._excluded_save_params(), "alpha_eval_env"]
 
     def _wrap_env_for_model(self, env: GymEnv) -> VecEnv:
         return self.make_lazy_env(env, self.max_skip, self.gamma)
@@ -492,6 +580,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.policy.set_training_mode(False)
         n_steps = 0
         rollout_buffer.reset()
+        # "evaluation" and "calibrated": the deployed policy plays its episodes before the multiplier's adjustment
+        # (the callback's on_rollout_start)
+        self._measure_deployed_policy_if_due()
         callback.on_rollout_start()
         if use_masking is None:
             use_masking = getattr(self, "_use_masking", True)
