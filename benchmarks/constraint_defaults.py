@@ -197,12 +197,24 @@ def main() -> None:
     parser.add_argument("--variant", default="defaults", choices=sorted(VARIANTS))
     parser.add_argument("--budget-scale", type=float, default=1.0)
     parser.add_argument("--name", default=None, help="result file stem (default constraint_<variant>)")
+    parser.add_argument(
+        "--frontier-settings",
+        action="store_true",
+        help="fine-tune with the frontier's per-task PPO settings (benchmarks.frontier.FINETUNE_PPO_SETTINGS: CartPole's "
+        "quickstart recipe), so that the cells compare with the frontier's LazyPPO cells",
+    )
     args = parser.parse_args()
+    ppo_settings: dict[str, dict[str, Any]] = {}
+    if args.frontier_settings:
+        from benchmarks.frontier import FINETUNE_PPO_SETTINGS  # frontier imports this module
+
+        ppo_settings = FINETUNE_PPO_SETTINGS
     cells = []
     for task in args.tasks:
         for eps in args.targets:
             for seed in args.seeds:
-                cell = run_cell(task, eps, seed, args.variant, int(BUDGETS[task] * args.budget_scale))
+                budget = int(BUDGETS[task] * args.budget_scale)
+                cell = run_cell(task, eps, seed, args.variant, budget, ppo_settings=ppo_settings.get(task))
                 rules = ", ".join(
                     f"{rule} {summary['skip_ratio']:.3f} / {summary['normalised']:.2f}"
                     for rule, summary in [*cell["deployed"].items(), ("sampled", cell["sampled"])]
