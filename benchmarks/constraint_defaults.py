@@ -64,6 +64,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # candidate measure (LazyMAPPO's default): the deployed ratio at the training states plus its running offset to
     # episodes the deployed policy plays itself, on 10 % of the steps trained
     "calibrated": dict(alpha_measure="calibrated"),
+    # the same with the multiplier's band narrowed from [eps, eps + 0.05] to [eps, eps + 0.02]: the calibrated runs
+    # deploy what they measure and end in the upper half of the band, where eps 0.8 loses score
+    "calibrated_narrow_band": dict(alpha_measure="calibrated", skip_ratio_tolerance=0.02),
 }
 
 

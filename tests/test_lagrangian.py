@@ -431,3 +431,7 @@ def test_the_calibrated_measure_survives_save_and_load(tmp_path):
     hand_built = LazyPPO.load(tmp_path / "model.zip", env=_hand_built_lazy_env())
     with pytest.raises(ValueError, match=r"alpha_eval_env="):
         hand_built.learn(100, reset_num_timesteps=False)
+    # passed again to load, it is used
+    given = LazyPPO.load(tmp_path / "model.zip", env=_hand_built_lazy_env(), alpha_eval_env="CartPole-v1")
+    given.learn(4000, reset_num_timesteps=False)
+    assert given.alpha_eval_env == "CartPole-v1" and given.lagrangian_callback.n_offset_measurements > saved[1]
