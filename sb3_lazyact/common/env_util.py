@@ -192,8 +192,7 @@ def make_lazy_vec_env(
         frame_stack=frame_stack,
         lazy_wrapper=False,
     )
-    setattr(vec_env, EVALUATION_ENV_ATTRIBUTE, maker)
-    return vec_env
+    return record_evaluation_env_maker(vec_env, maker)
 
 
 def record_evaluation_env_maker(vec_env: VecEnv, maker: Callable[..., VecEnv]) -> VecEnv:
