@@ -10,8 +10,8 @@ score, budget, command and package versions go to ``benchmarks/checkpoints/``.
 
 rl-zoo has no MinAtar entry: MinAtar Breakout's PPO uses the benchmark suite's settings (``NOT_IN_ZOO``: the
 PPO-on-MinAtar settings of the Atari recipe, 8 envs, 128-step rollouts, the MinAtar CNN), and its env is built with
-a 10,000-step time limit (``benchmarks.common.env_source``). rl-zoo's gSDE settings (``use_sde``, ``sde_sample_freq``:
-Pendulum-v1) are left out, as LazyPPO does not support gSDE and ``from_ppo`` refuses a gSDE PPO.
+a 10,000-step time limit (``benchmarks.common.env_source``). rl-zoo's settings are used as they are, gSDE included
+(``use_sde``, ``sde_sample_freq``: Pendulum-v1), which ``LazyPPO.from_ppo`` carries over.
 
     python -m benchmarks.baselines --tasks CartPole-v1 Acrobot-v1 LunarLander-v3 MinAtar/Breakout-v1 --seed 0
 
@@ -41,17 +41,16 @@ EVAL_EPISODES = 20
 # Primitive-step budgets: rl-zoo's for CartPole; Acrobot and LunarLander reach rl-zoo-level scores well before
 # rl-zoo's 1M steps
 # MinAtar Breakout: the benchmark suite's paper-profile pre-training budget (3M steps, about 15 minutes on one core)
-# Pendulum-v1 (a held-out continuous-action check, not one of issue 13's tasks): twice rl-zoo's 100k, since its PPO
-# trains without gSDE here
+# Pendulum-v1 (a held-out continuous-action check with gSDE, not one of issue 13's tasks): rl-zoo's 100k
 BUDGETS = {
     "CartPole-v1": 100_000,
     "Acrobot-v1": 300_000,
     "LunarLander-v3": 1_000_000,
     "MinAtar/Breakout-v1": 3_000_000,
-    "Pendulum-v1": 200_000,
+    "Pendulum-v1": 100_000,
 }
-# rl-zoo settings the baselines leave out: gSDE, which LazyPPO does not support (from_ppo refuses a gSDE PPO)
-WITHOUT_ZOO_KEYS = ("use_sde", "sde_sample_freq")
+# rl-zoo settings the baselines leave out (none: gSDE is carried over by from_ppo)
+WITHOUT_ZOO_KEYS: tuple[str, ...] = ()
 # PPO settings of tasks rl-zoo has no entry for, in rl-zoo's format (benchmarks.suite.TASKS takes them from here)
 NOT_IN_ZOO: dict[str, dict[str, Any]] = {
     "MinAtar/Breakout-v1": dict(

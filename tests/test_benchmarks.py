@@ -193,17 +193,18 @@ def test_minatar_breakout_baseline_ships_with_its_settings_and_time_limit():
     assert result["mean_reward"] > 5 * record["random_score"]
 
 
-def test_pendulum_baseline_ships_without_gsde_and_converts():
-    """rl-zoo's Pendulum PPO uses gSDE, which LazyPPO does not support: the baseline leaves it out, and converts."""
+def test_pendulum_baseline_ships_with_gsde_and_converts():
+    """rl-zoo's Pendulum PPO uses gSDE: the baseline keeps it, and from_ppo carries it over."""
     from benchmarks.baselines import load_baseline, zoo_hyperparameters
     from benchmarks.constraint_defaults import eval_env
     from sb3_lazyact import LazyPPO, evaluate_lazy_policy, make_lazy_vec_env
 
     task = "Pendulum-v1"
-    assert "use_sde" not in zoo_hyperparameters(task) and "sde_sample_freq" not in zoo_hyperparameters(task)
+    assert zoo_hyperparameters(task)["use_sde"] and zoo_hyperparameters(task)["sde_sample_freq"] == 4
     ppo, record = load_baseline(task)
-    assert not ppo.use_sde and record["score_mean"] > -250 and record["random_score"] < -1000
+    assert ppo.use_sde and record["score_mean"] > -250 and record["random_score"] < -1000
     lazy = LazyPPO.from_ppo(ppo, make_lazy_vec_env(task, max_skip=9, gamma=ppo.gamma), max_skip=9, target_skip_ratio=0.0)
+    assert lazy.use_sde and lazy.sde_sample_freq == 4
     # at target 0 the converted policy acts as the PPO (P(k = 0) = 0.99 start: nearly every state is a decision)
     result = evaluate_lazy_policy(lazy, eval_env(task, 0), n_eval_episodes=2, count_flops=False)
     assert result["skip_ratio"] < 0.05 and result["mean_reward"] > -400

@@ -90,9 +90,10 @@ def test_cnn_policy_builds_on_images():
     assert policy.skip_net.in_features == 512
 
 
-def test_sde_is_rejected():
+def test_sde_needs_a_continuous_action():
     with pytest.raises(ValueError, match="use_sde"):
-        make_policy(spaces.Box(-1, 1, shape=(1,)), use_sde=True)
+        make_policy(spaces.Discrete(3), use_sde=True)
+    assert make_policy(spaces.Box(-1, 1, shape=(1,)), use_sde=True).use_sde
 
 
 @pytest.fixture(scope="module")

@@ -238,8 +238,9 @@ class DeterministicActor(nn.Module):
         super().__init__()
         if not isinstance(policy, ActorCriticPolicy) or isinstance(policy, LazyActorCriticPolicy):
             raise TypeError(f"policy must be a plain SB3 ActorCriticPolicy, got {type(policy).__name__}")
-        if policy.squash_output or policy.use_sde:
-            raise ValueError("policies with squash_output=True or use_sde=True are not supported by the deterministic actor")
+        if policy.squash_output:
+            # (gSDE's deterministic action is the action head's mean, as without it)
+            raise ValueError("policies with squash_output=True are not supported by the deterministic actor")
         space = policy.action_space
         if not isinstance(space, (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Box)):
             raise ValueError(f"unsupported action space {space}")

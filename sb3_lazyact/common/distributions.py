@@ -1,5 +1,6 @@
 """Joint distribution over the skip length k and the action a conditioned on it."""
 
+import copy
 from typing import Any
 
 import torch as th
@@ -14,6 +15,7 @@ from stable_baselines3.common.distributions import (
     DiagGaussianDistribution,
     Distribution,
     MultiCategoricalDistribution,
+    StateDependentNoiseDistribution,
 )
 from torch import nn
 
@@ -39,18 +41,23 @@ def split_composite_space(action_space: spaces.Space) -> tuple[int, spaces.Space
     )
 
 
-def make_inner_distribution(inner_space: spaces.Space) -> Distribution:
+def make_inner_distribution(inner_space: spaces.Space, sde_kwargs: dict[str, Any] | None = None) -> Distribution:
     """
     SB3 distribution of the inner action.
 
     :param inner_space: Flat inner space from :func:`split_composite_space`
-    :return: ``CategoricalDistribution``, ``MultiCategoricalDistribution`` or ``DiagGaussianDistribution``
+    :param sde_kwargs: For a ``Box`` inner space, the arguments of SB3's ``StateDependentNoiseDistribution`` (gSDE,
+        the policy's ``dist_kwargs``); None: a ``DiagGaussianDistribution``
+    :return: ``CategoricalDistribution``, ``MultiCategoricalDistribution``, ``DiagGaussianDistribution`` or
+        ``StateDependentNoiseDistribution``
     """
     if isinstance(inner_space, spaces.MultiDiscrete):
         if len(inner_space.nvec) == 1:
             return CategoricalDistribution(int(inner_space.nvec[0]))
         return MultiCategoricalDistribution([int(n) for n in inner_space.nvec])
     assert isinstance(inner_space, spaces.Box)
+    if sde_kwargs is not None:
+        return StateDependentNoiseDistribution(int(inner_space.shape[0]), **sde_kwargs)
     return DiagGaussianDistribution(int(inner_space.shape[0]))
 
 
@@ -100,6 +107,8 @@ class SkipActionDistribution:
     :param condition_on_skip: Feed ``onehot(k)`` to ``action_net``; if False, ``action_net`` takes the latent
         alone and the action does not depend on k
     :param deterministic_skip: The deterministic skip length (see :func:`deterministic_skip_length`)
+    :param noise_distribution: gSDE: the policy's ``StateDependentNoiseDistribution``, whose exploration matrices
+        (drawn by the policy's ``reset_noise``) the action distributions share; its noise is ``latent_pi @ W``
     """
 
     def __init__(
@@ -110,6 +119,7 @@ class SkipActionDistribution:
         log_std: nn.Parameter | None = None,
         condition_on_skip: bool = True,
         deterministic_skip: str = "mode",
+        noise_distribution: StateDependentNoiseDistribution | None = None,
     ) -> None:
         self.max_skip = max_skip
         self.deterministic_skip = deterministic_skip
@@ -118,6 +128,7 @@ class SkipActionDistribution:
         self.action_net = action_net
         self.log_std = log_std
         self.is_continuous = isinstance(inner_space, spaces.Box)
+        self.noise_distribution = noise_distribution
         self.skip_distribution = CategoricalDistribution(max_skip + 1)
         self.latent_pi: th.Tensor | None = None
 
@@ -141,6 +152,10 @@ class SkipActionDistribution:
         :return: A fresh SB3 distribution with its parameters set
         """
         params = self.action_parameters(skips)
+        if self.noise_distribution is not None:
+            # a shallow copy shares the exploration matrices the policy drew, and holds its own mean and std
+            assert self.latent_pi is not None and self.log_std is not None
+            return copy.copy(self.noise_distribution).proba_distribution(params, self.log_std, self.latent_pi)
         distribution = make_inner_distribution(self.inner_space)
         if self.is_continuous:
             return distribution.proba_distribution(params, self.log_std)

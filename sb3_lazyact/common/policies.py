@@ -6,6 +6,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.distributions import StateDependentNoiseDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import (
     BaseFeaturesExtractor,
@@ -129,6 +130,10 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         LazyPPO sets it to ``target_skip_ratio`` by default
     :param condition_action_on_skip: Feed ``onehot(k)`` to the action head (the LazyAct authors' design); False
         makes the action independent of k
+    :param use_sde: gSDE (continuous actions only): the action's exploration noise is ``latent_pi @ W``, W an
+        exploration matrix drawn at :meth:`reset_noise` (per env) and held between draws, as in SB3's
+        ``ActorCriticPolicy``; the action head's mean still sees ``onehot(k)``, the noise and its scale (``log_std``,
+        of shape ``(latent_dim_pi, action_dim)``) the actor latent only
     :param deterministic_skip: The skip length of the deterministic policy (``predict(deterministic=True)``, the
         deployment runner and the exported actor): ``"mode"`` (argmax of ``pi_k``), ``"sample"`` (drawn from
         ``pi_k``) or ``"mean"`` (the expected skip length, rounded); the action is the mode given that k (see
@@ -164,9 +169,14 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         if deterministic_skip not in DETERMINISTIC_SKIP_RULES:
             raise ValueError(f"deterministic_skip must be one of {DETERMINISTIC_SKIP_RULES}, got {deterministic_skip!r}")
         self.deterministic_skip = deterministic_skip
-        if use_sde:
-            raise ValueError("use_sde=True is not supported by LazyAct policies, got use_sde=True")
         self.max_skip, self.inner_action_space = split_composite_space(action_space)
+        if use_sde and not isinstance(self.inner_action_space, spaces.Box):
+            raise ValueError(
+                f"use_sde=True (gSDE) needs a continuous (Box) action, got use_sde=True with the inner action space "
+                f"{self.inner_action_space}"
+            )
+        if squash_output:
+            raise ValueError("squash_output=True is not supported by LazyAct policies, got squash_output=True")
         self.detach_skip_features = detach_skip_features
         self.initial_no_skip_prob = initial_no_skip_prob
         self.condition_action_on_skip = condition_action_on_skip
@@ -187,7 +197,7 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
             net_arch=net_arch,
             activation_fn=activation_fn,
             ortho_init=ortho_init,
-            use_sde=False,
+            use_sde=use_sde,
             log_std_init=log_std_init,
             full_std=full_std,
             use_expln=use_expln,
@@ -226,10 +236,15 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         n_skips = self.max_skip + 1
         action_input_dim = latent_dim_pi + (n_skips if self.condition_action_on_skip else 0)
 
-        self.action_dist = make_inner_distribution(self.inner_action_space)
+        self.action_dist = make_inner_distribution(self.inner_action_space, self.dist_kwargs if self.use_sde else None)
         self.skip_net = nn.Linear(latent_dim_pi, n_skips)
         self.log_std: nn.Parameter | None = None
-        if self.lazy_distribution_is_continuous:
+        if isinstance(self.action_dist, StateDependentNoiseDistribution):
+            # gSDE: the mean sees [latent, onehot(k)], the noise (and so the std) the actor latent alone, as in SB3
+            self.action_net, self.log_std = self.action_dist.proba_distribution_net(
+                latent_dim=action_input_dim, log_std_init=self.log_std_init, latent_sde_dim=latent_dim_pi
+            )
+        elif self.lazy_distribution_is_continuous:
             self.action_net, self.log_std = self.action_dist.proba_distribution_net(
                 latent_dim=action_input_dim, log_std_init=self.log_std_init
             )
@@ -286,6 +301,7 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
             self.log_std,
             self.condition_action_on_skip,
             self.deterministic_skip,
+            self.action_dist if self.use_sde else None,
         )
         if action_masks is None:
             distribution = SkipActionDistribution(*arguments)

@@ -85,15 +85,20 @@ def _pick(arguments: Mapping[str, Any], names: tuple[str, ...]) -> dict[str, Any
 def on_policy_arguments(arguments: Mapping[str, Any]) -> dict[str, Any]:
     """
     The keyword arguments of SB3's ``OnPolicyAlgorithm.__init__`` for a lazy algorithm: those of
-    ``ON_POLICY_ARGUMENTS`` taken by name from the algorithm's constructor, without gSDE (``use_sde=False``,
-    ``sde_sample_freq=-1``: the skip and action distributions have no state-dependent noise) and with
-    ``_init_setup_model=False`` (the algorithm sets its model up itself, once its own attributes exist).
+    ``ON_POLICY_ARGUMENTS`` taken by name from the algorithm's constructor, gSDE's ``use_sde`` and
+    ``sde_sample_freq`` where the constructor takes them (LazyPPO; else ``use_sde=False``, ``sde_sample_freq=-1``)
+    and ``_init_setup_model=False`` (the algorithm sets its model up itself, once its own attributes exist).
 
     :param arguments: The constructor's arguments, with the values it checked or defaulted (its ``locals()``)
     :return: Keyword arguments for ``OnPolicyAlgorithm.__init__`` (besides ``policy`` and ``env``)
     :raises KeyError: naming the arguments missing from ``arguments``
     """
-    return {**_pick(arguments, ON_POLICY_ARGUMENTS), "use_sde": False, "sde_sample_freq": -1, "_init_setup_model": False}
+    return {
+        **_pick(arguments, ON_POLICY_ARGUMENTS),
+        "use_sde": bool(arguments.get("use_sde", False)),
+        "sde_sample_freq": int(arguments.get("sde_sample_freq", -1)),
+        "_init_setup_model": False,
+    }
 
 
 def trainable_parameters(policy: nn.Module, trainable: str) -> list[nn.Parameter]:

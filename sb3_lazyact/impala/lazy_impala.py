@@ -823,6 +823,11 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
             raise TypeError(
                 f"unsupported PPO policy class {type(ppo_model.policy).__name__}: expected one of Mlp/Cnn/MultiInput"
             )
+        if ppo_model.use_sde:
+            raise ValueError(
+                "the PPO uses gSDE (use_sde=True), which LazyIMPALA's actors do not support: convert it with "
+                "LazyPPO.from_ppo, or pre-train the PPO with use_sde=False"
+            )
         policy_kwargs = dict(ppo_model.policy_kwargs)
         policy_kwargs.update(kwargs.pop("policy_kwargs", None) or {})
         policy_kwargs.setdefault("ortho_init", ppo_model.policy.ortho_init)

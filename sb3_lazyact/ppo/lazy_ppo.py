@@ -94,6 +94,8 @@ PPO_INHERITED_ARGUMENTS = (
     "ent_coef",
     "vf_coef",
     "max_grad_norm",
+    "use_sde",
+    "sde_sample_freq",
 )
 
 # SB3 PPO's defaults, in primitive steps; LazyPPO's defaults are these converted to decisions at the target
@@ -206,6 +208,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         the target, ``round(2048 * (1 - eps))`` (see :func:`~sb3_lazyact.common.semi_mdp.decisions_at_target`), so
         that at eps 0 a LazyPPO collects the rollouts of SB3's default PPO
     :param batch_size: Decisions per mini-batch; default SB3 PPO's 64 scaled the same way (at least 2)
+    :param use_sde: gSDE for a continuous action (SB3's generalised state-dependent exploration, see
+        :class:`~sb3_lazyact.common.policies.LazyActorCriticPolicy`); the skip length stays categorical
+    :param sde_sample_freq: Draw a new exploration matrix every ``sde_sample_freq`` decisions per env (SB3's counts
+        primitive steps; a held action is not re-sampled anyway), -1: only at the start of each rollout
     (the other parameters are those of SB3's ``PPO``)
     """
 
@@ -250,6 +256,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         vf_coef: float = 0.5,
         cost_vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
         target_kl: float | None = None,
         trainable: str = "all",
         factored_policy_loss: bool = True,
@@ -320,6 +328,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         else:
             check_int_at_least("batch_size", batch_size, 1, "decisions per mini-batch")
         check_int_at_least("n_steps", n_steps, 1, "decisions per env per rollout")
+        if not isinstance(use_sde, (bool, np.bool_)):
+            raise TypeError(f"use_sde must be a bool, got {use_sde!r}")
+        if sde_sample_freq != -1:
+            check_int_at_least("sde_sample_freq", sde_sample_freq, 1, "decisions between two gSDE noise draws, or -1")
         self.lagrangian_callback = lagrangian_callback
         self.factored_policy_loss = factored_policy_loss
         self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
@@ -527,7 +539,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             action_mask_size=None if isinstance(inner_action_space, spaces.Box) else action_mask_size(inner_action_space),
         )
         self.policy = self.policy_class(  # type: ignore[assignment]
-            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
+            self.observation_space, self.action_space, self.lr_schedule, use_sde=self.use_sde, **self.policy_kwargs
         )
         if not isinstance(self.policy, LazyActorCriticPolicy):
             raise TypeError(f"policy must be a LazyActorCriticPolicy, got {type(self.policy).__name__}")
@@ -588,8 +600,13 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             use_masking = getattr(self, "_use_masking", True)
         use_masking = bool(use_masking) and is_masking_supported(env)
         action_masks = None
+        if self.use_sde:
+            self.policy.reset_noise(env.num_envs)
 
         while n_steps < n_rollout_steps:
+            if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
+                # a new exploration matrix every sde_sample_freq decisions, as SB3 draws one every sde_sample_freq steps
+                self.policy.reset_noise(env.num_envs)
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
                 if use_masking:
@@ -688,6 +705,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         for epoch in range(self.n_epochs):
             approx_kl_divs = []
             for rollout_data in self.rollout_buffer.get(self.batch_size):
+                if self.use_sde:
+                    # as SB3's PPO: re-draw the exploration matrix, since log_std has changed
+                    self.policy.reset_noise(self.batch_size)
                 values, cost_values, skip_log_prob, action_log_prob, skip_entropy, action_entropy = (
                     self.policy.evaluate_actions(
                         rollout_data.observations, rollout_data.actions, action_masks=rollout_data.action_masks
@@ -924,7 +944,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         1.0.
 
         PPO hyperparameters (gamma, gae_lambda, n_epochs, learning_rate, clip_range, ent_coef, vf_coef,
-        max_grad_norm) default to the PPO's; ``kwargs`` override them and pass any other LazyPPO argument.
+        max_grad_norm, and gSDE's use_sde and sde_sample_freq) default to the PPO's; ``kwargs`` override them and pass
+        any other LazyPPO argument. A gSDE PPO (rl-zoo's Pendulum, MountainCarContinuous, PyBullet settings) converts to
+        a gSDE LazyPPO with its ``log_std`` (``sde_sample_freq`` then counts decisions instead of primitive steps).
         The PPO's ``n_steps`` counts primitive steps per env and rollout, LazyPPO's counts decisions, so they are
         converted: ``n_steps = max(1, round(ppo.n_steps * (1 - target_skip_ratio)))`` decisions, which span about
         the PPO's ``n_steps`` primitive steps once the policy skips at the target, and ``batch_size`` is scaled
@@ -971,8 +993,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         policy_name = _PPO_TO_LAZY_POLICY.get(type(ppo_policy))
         if policy_name is None:
             raise TypeError(f"unsupported PPO policy class {type(ppo_policy).__name__}: expected one of Mlp/Cnn/MultiInput")
-        if getattr(ppo_policy, "use_sde", False):
-            raise ValueError("the PPO uses gSDE (use_sde=True), which LazyPPO does not support")
+        if ppo_policy.squash_output:
+            raise ValueError("the PPO squashes its actions (squash_output=True), which LazyPPO does not support")
         if env is None:
             env = ppo_model.get_env()
             if env is None:
@@ -1093,12 +1115,18 @@ def copy_ppo_weights(ppo_policy: ActorCriticPolicy | MaskableActorCriticPolicy, 
     if unexpected or any(not name.startswith(expected_missing) for name in missing):
         raise ValueError(f"PPO and LazyAct policy architectures differ: missing {missing}, unexpected {unexpected}")
     latent_dim = ppo_policy.action_net.weight.shape[1]
+    ppo_log_std = getattr(ppo_policy, "log_std", None) if isinstance(ppo_policy, ActorCriticPolicy) else None
+    if lazy_policy.log_std is not None and ppo_log_std is not None and lazy_policy.log_std.shape != ppo_log_std.shape:
+        raise ValueError(
+            f"the PPO's log_std has shape {tuple(ppo_log_std.shape)} (use_sde={ppo_policy.use_sde}), the LazyAct "
+            f"policy's {tuple(lazy_policy.log_std.shape)} (use_sde={lazy_policy.use_sde}): convert with the PPO's use_sde"
+        )
     with th.no_grad():
         lazy_policy.action_net.weight.zero_()
         lazy_policy.action_net.weight[:, :latent_dim].copy_(ppo_policy.action_net.weight)
         lazy_policy.action_net.bias.copy_(ppo_policy.action_net.bias)
-        if lazy_policy.log_std is not None and isinstance(ppo_policy, ActorCriticPolicy):
-            lazy_policy.log_std.copy_(ppo_policy.log_std)  # type: ignore[arg-type]
+        if lazy_policy.log_std is not None and ppo_log_std is not None:
+            lazy_policy.log_std.copy_(ppo_log_std)
         lazy_policy.cost_value_net.weight.zero_()
         lazy_policy.cost_value_net.bias.zero_()
 
