@@ -33,6 +33,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from torch import nn
 
 from benchmarks.common import command_line, env_source, minatar_cnn_policy_kwargs, versions
 
@@ -41,13 +42,15 @@ EVAL_EPISODES = 20
 # Primitive-step budgets: rl-zoo's for CartPole; Acrobot and LunarLander reach rl-zoo-level scores well before
 # rl-zoo's 1M steps
 # MinAtar Breakout: the benchmark suite's paper-profile pre-training budget (3M steps, about 15 minutes on one core)
-# Pendulum-v1 (a held-out continuous-action check with gSDE, not one of issue 13's tasks): rl-zoo's 100k
+# Pendulum-v1 and MountainCarContinuous-v0 (held-out continuous-action checks with gSDE, not issue 13's tasks): rl-zoo's
+# budgets
 BUDGETS = {
     "CartPole-v1": 100_000,
     "Acrobot-v1": 300_000,
     "LunarLander-v3": 1_000_000,
     "MinAtar/Breakout-v1": 3_000_000,
     "Pendulum-v1": 100_000,
+    "MountainCarContinuous-v0": 20_000,
 }
 # rl-zoo settings the baselines leave out (none: gSDE is carried over by from_ppo)
 WITHOUT_ZOO_KEYS: tuple[str, ...] = ()
@@ -104,6 +107,9 @@ def ppo_arguments(hyperparameters: dict[str, Any]) -> dict[str, Any]:
         value = arguments.get(key)
         if isinstance(value, str) and value.startswith("lin_"):
             arguments[key] = _linear(float(value[len("lin_") :]))
+    if isinstance(arguments.get("policy_kwargs"), str):
+        # rl-zoo writes policy_kwargs as a Python expression ("dict(log_std_init=-2, ortho_init=False)") and evaluates it
+        arguments["policy_kwargs"] = eval(arguments["policy_kwargs"], {"__builtins__": {}}, {"dict": dict, "nn": nn})
     return arguments
 
 

@@ -36,6 +36,7 @@ BUDGETS = {
     "LunarLander-v3": 200_000,
     "MinAtar/Breakout-v1": 1_000_000,
     "Pendulum-v1": 100_000,
+    "MountainCarContinuous-v0": 20_000,
 }
 EVAL_EPISODES = 10
 BAND_BELOW, BAND_ABOVE = 0.03, 0.10
@@ -67,6 +68,14 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the same with the multiplier's band narrowed from [eps, eps + 0.05] to [eps, eps + 0.02]: the calibrated runs
     # deploy what they measure and end in the upper half of the band, where eps 0.8 loses score
     "calibrated_narrow_band": dict(alpha_measure="calibrated", skip_ratio_tolerance=0.02),
+    # candidate damping: a quarter of the default integral gain (alpha_lr 2.0 -> 0.5, kp 2.0 kept). The skip ratio
+    # integrates alpha (a non-zero alpha moves the skip head every rollout), so the PI loop's damping ratio is about
+    # kp sqrt(g) / (2 sqrt(ki)), g the ratio's change per rollout per unit alpha: on Pendulum-v1 (g about 0.2) the
+    # defaults swing through the band with a period of about 6 rollouts
+    "damped": dict(alpha_lr=0.5),
+    # the same damping ratio from a stronger proportional term (kp 2 -> 4, ki 2 -> 1): the proportional term holds the
+    # ratio against the reward's drift while the smaller integral builds up
+    "damped_strong_p": dict(alpha_kp=4.0, alpha_lr=1.0),
 }
 
 

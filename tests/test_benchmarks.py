@@ -210,6 +210,24 @@ def test_pendulum_baseline_ships_with_gsde_and_converts():
     assert result["skip_ratio"] < 0.05 and result["mean_reward"] > -400
 
 
+def test_mountaincar_baseline_reads_rl_zoos_policy_kwargs_and_converts_at_the_target():
+    """rl-zoo's MountainCarContinuous PPO: gSDE, observation normalisation and policy_kwargs written as an expression."""
+    from benchmarks.baselines import load_baseline, ppo_arguments, zoo_hyperparameters
+    from benchmarks.constraint_defaults import eval_env
+    from sb3_lazyact import LazyPPO, evaluate_lazy_policy, make_lazy_vec_env
+
+    task = "MountainCarContinuous-v0"
+    arguments = ppo_arguments(zoo_hyperparameters(task))
+    assert arguments["use_sde"] and arguments["policy_kwargs"] == {"log_std_init": -3.29, "ortho_init": False}
+    ppo, record = load_baseline(task)
+    assert ppo.use_sde and ppo.get_vec_normalize_env() is not None
+    assert record["score_mean"] > 50 and record["random_score"] < 0
+    lazy = LazyPPO.from_ppo(ppo, make_lazy_vec_env(task, max_skip=9, gamma=ppo.gamma), max_skip=9, target_skip_ratio=0.5)
+    # the converted policy reaches the goal from the start (holding its push costs little here)
+    result = evaluate_lazy_policy(lazy, eval_env(task, 0), n_eval_episodes=1, count_flops=False)
+    assert result["mean_reward"] > 50 and abs(result["skip_ratio"] - 0.5) < 0.05
+
+
 def test_frontier_tables_every_deploy_rule_of_the_same_models():
     from benchmarks.frontier import rules_table
 

@@ -46,3 +46,12 @@ def test_defaults_raise_the_deployed_skip_ratio_on_acrobot():
 def test_defaults_hold_the_target_on_two_more_tasks(task, eps, budget):
     model, _, record = _fine_tune(task, eps, budget)
     _check(model, task, eps, record, min_normalised=0.9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("task", "budget"), [("Pendulum-v1", 100_000), ("MountainCarContinuous-v0", 20_000)])
+def test_defaults_hold_the_target_from_a_gsde_ppo(task, budget):
+    # held-out continuous-action tasks whose rl-zoo PPO uses gSDE (from_ppo carries it over), eps 0.8
+    model, _, record = _fine_tune(task, 0.8, budget)
+    assert model.use_sde
+    _check(model, task, 0.8, record, min_normalised=0.85)

@@ -108,6 +108,14 @@ def test_gsde_needs_a_continuous_action():
         gsde_policy(squash_output=True)
 
 
+def test_gsde_trains_from_scratch():
+    model = LazyPPO("MlpPolicy", "Pendulum-v1", target_skip_ratio=0.5, use_sde=True, n_steps=16, batch_size=16, seed=0)
+    assert isinstance(model.policy.action_dist, StateDependentNoiseDistribution)
+    log_std = model.policy.log_std.detach().clone()
+    model.learn(64)
+    assert model.num_timesteps >= 64 and not th.allclose(model.policy.log_std, log_std)
+
+
 def test_from_a_gsde_ppo_acts_and_explores_as_the_ppo(gsde_ppo):
     model = LazyPPO.from_ppo(gsde_ppo, "Pendulum-v1", max_skip=4, target_skip_ratio=0.5, seed=0)
     assert model.use_sde and model.sde_sample_freq == 4 and model.policy.use_sde
