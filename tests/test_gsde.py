@@ -100,8 +100,10 @@ def test_gsde_needs_a_continuous_action():
         LazyActorCriticPolicy(OBS_SPACE, composite_action_space(spaces.Discrete(3), 4), ConstantSchedule(1e-3), use_sde=True)
     with pytest.raises(ValueError, match="gSDE"):
         LazyPPO("MlpPolicy", "CartPole-v1", use_sde=True)
-    with pytest.raises(ValueError, match="sde_sample_freq"):
-        LazyPPO("MlpPolicy", "Pendulum-v1", use_sde=True, sde_sample_freq=0)
+    with pytest.raises(TypeError, match="sde_sample_freq"):
+        LazyPPO("MlpPolicy", "Pendulum-v1", use_sde=True, sde_sample_freq=2.5)
+    # SB3 reads any sde_sample_freq <= 0 as "once per rollout"; a PPO converted with one keeps it
+    assert LazyPPO("MlpPolicy", "Pendulum-v1", use_sde=True, sde_sample_freq=0).sde_sample_freq == 0
     with pytest.raises(TypeError, match="use_sde"):
         LazyPPO("MlpPolicy", "Pendulum-v1", use_sde="yes")
     with pytest.raises(ValueError, match="squash_output"):

@@ -211,7 +211,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param use_sde: gSDE for a continuous action (SB3's generalised state-dependent exploration, see
         :class:`~sb3_lazyact.common.policies.LazyActorCriticPolicy`); the skip length stays categorical
     :param sde_sample_freq: Draw a new exploration matrix every ``sde_sample_freq`` decisions per env (SB3's counts
-        primitive steps; a held action is not re-sampled anyway), -1: only at the start of each rollout
+        primitive steps; a held action is not re-sampled anyway); -1 (or any value <= 0, as in SB3): only at the start
+        of each rollout
     (the other parameters are those of SB3's ``PPO``)
     """
 
@@ -330,8 +331,11 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         check_int_at_least("n_steps", n_steps, 1, "decisions per env per rollout")
         if not isinstance(use_sde, (bool, np.bool_)):
             raise TypeError(f"use_sde must be a bool, got {use_sde!r}")
-        if sde_sample_freq != -1:
-            check_int_at_least("sde_sample_freq", sde_sample_freq, 1, "decisions between two gSDE noise draws, or -1")
+        if isinstance(sde_sample_freq, bool) or not isinstance(sde_sample_freq, (int, np.integer)):
+            raise TypeError(
+                f"sde_sample_freq must be an int (decisions between two gSDE noise draws; <= 0: once per rollout, as in "
+                f"SB3), got {sde_sample_freq!r}"
+            )
         self.lagrangian_callback = lagrangian_callback
         self.factored_policy_loss = factored_policy_loss
         self.lagrangian_scale = check_choice("lagrangian_scale", lagrangian_scale, LAGRANGIAN_SCALES)
