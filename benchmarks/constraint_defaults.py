@@ -76,6 +76,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the same damping ratio from a stronger proportional term (kp 2 -> 4, ki 2 -> 1): the proportional term holds the
     # ratio against the reward's drift while the smaller integral builds up
     "damped_strong_p": dict(alpha_kp=4.0, alpha_lr=1.0),
+    # both: damped_strong_p kept MinAtar's score but deployed under the band on Acrobot at eps 0.5, where its measure
+    # (the deployed rule at the training states) read the ratio higher than the deployed policy's own episodes
+    "calibrated_damped_strong_p": dict(alpha_measure="calibrated", alpha_kp=4.0, alpha_lr=1.0),
 }
 
 
