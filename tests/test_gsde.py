@@ -98,7 +98,7 @@ def test_gsde_joint_log_prob_and_entropy():
 def test_gsde_needs_a_continuous_action():
     with pytest.raises(ValueError, match=r"use_sde=True .*Box"):
         LazyActorCriticPolicy(OBS_SPACE, composite_action_space(spaces.Discrete(3), 4), ConstantSchedule(1e-3), use_sde=True)
-    with pytest.raises(ValueError, match="gSDE"):
+    with pytest.raises(ValueError, match=r"use_sde=True \(gSDE\) needs a continuous \(Box\) action.*MultiDiscrete"):
         LazyPPO("MlpPolicy", "CartPole-v1", use_sde=True)
     with pytest.raises(TypeError, match="sde_sample_freq"):
         LazyPPO("MlpPolicy", "Pendulum-v1", use_sde=True, sde_sample_freq=2.5)

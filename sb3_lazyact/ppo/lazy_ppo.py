@@ -342,6 +342,11 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
         if env is not None and _init_setup_model:
             env = self.make_lazy_env(env, self.max_skip, gamma)
+            if use_sde and not isinstance(env.action_space, spaces.Box):
+                raise ValueError(
+                    "use_sde=True (gSDE) needs a continuous (Box) action, got use_sde=True with the inner action space "
+                    f"{split_composite_space(env.action_space)[1]}: leave use_sde=False for discrete actions"
+                )
             if batch_size_is_default:
                 batch_size = rollout_batch_size(batch_size, n_steps, env.num_envs)
         if isinstance(policy, str) or (isinstance(policy, type) and issubclass(policy, LazyActorCriticPolicy)):
