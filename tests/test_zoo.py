@@ -187,3 +187,17 @@ def test_every_config_entry_trains(tmp_path, env_id):
     assert model.max_skip == 9 and model.target_skip_ratio == 0.8
     if env_id.startswith("Pong"):
         assert model.observation_space.shape == (4, 84, 84)  # stacked per primitive step, channel-first for the CNN
+
+
+def test_a_gsde_config_trains_through_the_launcher(tmp_path):
+    # rl-zoo's gSDE keys (Pendulum, MountainCarContinuous, PyBullet) are LazyPPO arguments
+    config = tmp_path / "lazy_ppo.yml"
+    config.write_text(
+        "Pendulum-v1:\n  n_envs: 2\n  n_timesteps: 1000\n  policy: 'MlpPolicy'\n  n_steps: 32\n  gamma: 0.9\n  use_sde: True\n"
+        "  sde_sample_freq: 4\n  max_skip: 9\n  target_skip_ratio: 0.5\n"
+    )
+    zoo("train", "--algo", "lazy_ppo", "--env", "Pendulum-v1", "-conf", str(config), "-f", str(tmp_path / "logs"), "-n", "300",
+        "--seed", "0", "--num-threads", "1", "--eval-freq", "-1")  # fmt: skip
+    (run,) = (tmp_path / "logs" / "lazy_ppo").iterdir()
+    model = LazyPPO.load(next(run.glob("*.zip")))
+    assert model.use_sde and model.sde_sample_freq == 4 and model.target_skip_ratio == 0.5
