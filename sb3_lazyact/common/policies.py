@@ -78,6 +78,19 @@ def skip_ratio_bias(max_skip: int, skip_ratio: float) -> th.Tensor:
     return th.as_tensor(0.5 * (low + high) * skip_values, dtype=th.float32)
 
 
+def check_sde_action(use_sde: bool, inner_action_space: spaces.Space) -> None:
+    """
+    :param use_sde: gSDE requested
+    :param inner_action_space: The inner (flat) action space, from :func:`split_composite_space`
+    :raises ValueError: naming ``use_sde`` and the space, for gSDE with a discrete inner action
+    """
+    if use_sde and not isinstance(inner_action_space, spaces.Box):
+        raise ValueError(
+            f"use_sde=True (gSDE) needs a continuous (Box) action, got use_sde=True with the inner action space "
+            f"{inner_action_space}: leave use_sde=False for discrete actions"
+        )
+
+
 # P(k = 0) of the skip head at the start when no skipping is asked for (target 0)
 UNCONSTRAINED_NO_SKIP_PROB = 0.99
 
@@ -170,11 +183,7 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
             raise ValueError(f"deterministic_skip must be one of {DETERMINISTIC_SKIP_RULES}, got {deterministic_skip!r}")
         self.deterministic_skip = deterministic_skip
         self.max_skip, self.inner_action_space = split_composite_space(action_space)
-        if use_sde and not isinstance(self.inner_action_space, spaces.Box):
-            raise ValueError(
-                f"use_sde=True (gSDE) needs a continuous (Box) action, got use_sde=True with the inner action space "
-                f"{self.inner_action_space}"
-            )
+        check_sde_action(use_sde, self.inner_action_space)
         if squash_output:
             raise ValueError("squash_output=True is not supported by LazyAct policies, got squash_output=True")
         self.detach_skip_features = detach_skip_features
@@ -236,7 +245,7 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         n_skips = self.max_skip + 1
         action_input_dim = latent_dim_pi + (n_skips if self.condition_action_on_skip else 0)
 
-        self.action_dist = make_inner_distribution(self.inner_action_space, self.dist_kwargs if self.use_sde else None)
+        self.action_dist = make_inner_distribution(self.inner_action_space, self.dist_kwargs)  # dist_kwargs: None without gSDE
         self.skip_net = nn.Linear(latent_dim_pi, n_skips)
         self.log_std: nn.Parameter | None = None
         if isinstance(self.action_dist, StateDependentNoiseDistribution):

@@ -53,7 +53,7 @@ from sb3_lazyact.common.lagrangian import (
 )
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import action_mask_size, get_action_masks, is_masking_supported
-from sb3_lazyact.common.policies import LazyActorCriticPolicy, default_skip_initialisation
+from sb3_lazyact.common.policies import LazyActorCriticPolicy, check_sde_action, default_skip_initialisation
 from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_at_target, rollout_batch_size
 from sb3_lazyact.common.training import (
     LazyAlgorithmMixin,
@@ -342,11 +342,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
         if env is not None and _init_setup_model:
             env = self.make_lazy_env(env, self.max_skip, gamma)
-            if use_sde and not isinstance(env.action_space, spaces.Box):
-                raise ValueError(
-                    "use_sde=True (gSDE) needs a continuous (Box) action, got use_sde=True with the inner action space "
-                    f"{split_composite_space(env.action_space)[1]}: leave use_sde=False for discrete actions"
-                )
+            # before SB3's own check, whose message names neither use_sde nor the action space
+            check_sde_action(use_sde, split_composite_space(env.action_space)[1])
             if batch_size_is_default:
                 batch_size = rollout_batch_size(batch_size, n_steps, env.num_envs)
         if isinstance(policy, str) or (isinstance(policy, type) and issubclass(policy, LazyActorCriticPolicy)):
