@@ -40,7 +40,7 @@ BUDGETS = {
 }
 EVAL_EPISODES = 10
 BAND_BELOW, BAND_ABOVE = 0.03, 0.10
-SKIP_RULES = ("mode", "mean", "sample")
+SKIP_RULES = ("mode", "mean", "median", "sample")
 # Named sets of overrides: "defaults" is the package's defaults; "previous_defaults" those before the constraint
 # issue (heads only, P(k = 0) = 0.99 start, raw advantages, one-sided dual ascent of 0.05 per 100 gradient steps on
 # the sampled skip ratio, the mode of pi_k deployed); "faster_skip_head" and "mode_rule" candidate defaults (below)
@@ -62,6 +62,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # candidate deploy rule: the mode of pi_k, which the multiplier then measures during training (alpha_measure
     # "deployed"); models trained for the default rounded mean keep more of MinAtar's score under the mode
     "mode_rule": dict(policy_kwargs=dict(deterministic_skip="mode")),
+    # candidate deploy rule: the median of pi_k (a quantile, one of the issue's candidates), trained for as mode_rule is.
+    # Where pi_k is bimodal it deploys a length of the heavier mode, not the mean's length in between that the policy
+    # seldom samples; where the likeliest single length is 0 but most of the mass is on longer ones it skips, where the
+    # mode does not (mode_rule deployed under the band on Acrobot at eps 0.5)
+    "median_rule": dict(policy_kwargs=dict(deterministic_skip="median")),
     # candidate measure (LazyMAPPO's default): the deployed ratio at the training states plus its running offset to
     # episodes the deployed policy plays itself, on 10 % of the steps trained
     "calibrated": dict(alpha_measure="calibrated"),

@@ -1,4 +1,4 @@
-"""The deterministic skip-length rules ("mode" and "mean") agree on every acting path."""
+"""The deterministic skip-length rules ("mode", "mean", "median", "sample") agree on every acting path."""
 
 import numpy as np
 import pytest
@@ -17,8 +17,22 @@ def test_rules_on_hand_computed_distributions():
     np.testing.assert_array_equal(deterministic_skip_length(logits, "mode"), [0, 0, 1, 0])
     # E[k] = 1.0, 0.7, 1.0, 0.15 -> rounded 1, 1, 1, 0
     np.testing.assert_array_equal(deterministic_skip_length(logits, "mean"), [1, 1, 1, 0])
-    with pytest.raises(ValueError, match=r"deterministic_skip must be one of \('mode', 'mean', 'sample'\), got 'median'"):
-        deterministic_skip_length(logits, "median")
+    # cumulative P(K <= k): (0.5, 0.5, 1), (0.6, 0.7, 1), (0.1, 0.9, 1), (0.9, 0.95, 1)
+    np.testing.assert_array_equal(deterministic_skip_length(logits, "median"), [0, 0, 1, 0])
+    with pytest.raises(
+        ValueError, match=r"deterministic_skip must be one of \('mode', 'mean', 'median', 'sample'\), got 'quantile'"
+    ):
+        deterministic_skip_length(logits, "quantile")
+
+
+def test_median_follows_the_mass_where_mode_and_mean_do_not():
+    # bimodal (act now or hold long): the mean falls on a length pi_k never takes, the median on the heavier mode;
+    # spread (the single likeliest length is 0, most of the mass is on long ones): the mode skips nothing
+    probs = th.tensor([[0.45, 0.0, 0.0, 0.0, 0.55], [0.3, 0.175, 0.175, 0.175, 0.175], [0.55, 0.0, 0.0, 0.0, 0.45]])
+    logits = th.log(probs + 1e-12)
+    np.testing.assert_array_equal(deterministic_skip_length(logits, "mean"), [2, 2, 2])
+    np.testing.assert_array_equal(deterministic_skip_length(logits, "mode"), [4, 0, 0])
+    np.testing.assert_array_equal(deterministic_skip_length(logits, "median"), [4, 2, 0])
 
 
 def _spread_model() -> LazyPPO:
@@ -38,19 +52,23 @@ def _spread_model() -> LazyPPO:
     return model
 
 
-def test_mean_rule_in_predict_differs_from_the_mode_and_follows_the_expected_skip():
+@pytest.mark.parametrize("rule", ["mean", "median"])
+def test_rule_in_predict_differs_from_the_mode_and_follows_pi_k(rule):
     model = _spread_model()
+    model.policy.deterministic_skip = rule
     obs = sample_obs(model.observation_space, n=256)
     actions, _ = model.predict(obs, deterministic=True)
     with th.no_grad():
         logits = model.policy.get_distribution(model.policy.obs_to_tensor(obs)[0]).skip_distribution.distribution.logits
-    np.testing.assert_array_equal(actions[:, 0], deterministic_skip_length(logits, "mean").numpy())
+    np.testing.assert_array_equal(actions[:, 0], deterministic_skip_length(logits, rule).numpy())
     assert not np.array_equal(actions[:, 0], deterministic_skip_length(logits, "mode").numpy())
 
 
+@pytest.mark.parametrize("rule", ["mean", "median"])
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
-def test_exported_actor_uses_the_policys_rule(fmt, tmp_path):
+def test_exported_actor_uses_the_policys_rule(fmt, rule, tmp_path):
     model = _spread_model()
+    model.policy.deterministic_skip = rule
     obs = sample_obs(model.observation_space, n=256)
     expected, _ = model.predict(obs, deterministic=True)
     skips, actions = run_exported(export_lazy_actor(model, tmp_path / f"actor.{fmt}", format=fmt), fmt, obs)
@@ -75,8 +93,10 @@ def test_runner_paths_agree_and_the_rule_survives_save_and_load(tmp_path):
 
 
 def test_an_unknown_rule_is_refused():
-    with pytest.raises(ValueError, match=r"deterministic_skip must be one of \('mode', 'mean', 'sample'\), got 'median'"):
-        LazyPPO("MlpPolicy", "CartPole-v1", policy_kwargs=dict(deterministic_skip="median"))
+    with pytest.raises(
+        ValueError, match=r"deterministic_skip must be one of \('mode', 'mean', 'median', 'sample'\), got 'quantile'"
+    ):
+        LazyPPO("MlpPolicy", "CartPole-v1", policy_kwargs=dict(deterministic_skip="quantile"))
 
 
 def test_sample_rule_draws_from_pi_k_and_takes_the_actions_mode():

@@ -155,8 +155,8 @@ class DeterministicLazyActor(nn.Module):
     """
     The deterministic acting path of a LazyAct policy as one plain module: observation preprocessing, the
     features extractor (the actor's one when it is not shared), the actor branch of the MLP extractor, the skip
-    head (``k`` = its mode, the rounded expected skip length for ``deterministic_skip="mean"``, a draw from
-    ``pi_k`` for ``"sample"``) and the
+    head (``k`` = its mode, the rounded expected skip length for ``deterministic_skip="mean"``, the median of
+    ``pi_k`` for ``"median"``, a draw from ``pi_k`` for ``"sample"``) and the
     action head at that k (its mode: per categorical, or the mean for ``Box``,
     clipped to the action bounds as ``predict`` does). No SB3 distribution objects are built.
 

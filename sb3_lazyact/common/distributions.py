@@ -61,7 +61,7 @@ def make_inner_distribution(inner_space: spaces.Space, sde_kwargs: dict[str, Any
     return DiagGaussianDistribution(int(inner_space.shape[0]))
 
 
-DETERMINISTIC_SKIP_RULES = ("mode", "mean", "sample")
+DETERMINISTIC_SKIP_RULES = ("mode", "mean", "median", "sample")
 
 
 def deterministic_skip_length(skip_logits: th.Tensor, rule: str = "mode") -> th.Tensor:
@@ -71,6 +71,10 @@ def deterministic_skip_length(skip_logits: th.Tensor, rule: str = "mode") -> th.
 
     - ``"mode"``: ``argmax_k pi_k(k | s)`` (SB3's deterministic action);
     - ``"mean"``: ``floor(E[k] + 1/2)``, the expected skip length rounded to the nearest integer;
+    - ``"median"``: the smallest k with ``P(K <= k) >= 1/2``, the median of ``pi_k``. Like the mode it is a
+      length the policy itself samples often (where ``pi_k`` is bimodal, hold long or act now, the mean falls
+      in between, on a length it seldom samples), and like the mean it follows the whole distribution (a ``pi_k``
+      whose single most likely length is 0 but which puts most of its mass on longer ones is deployed skipping);
     - ``"sample"``: k drawn from ``pi_k(. | s)`` (by the Gumbel-max trick, so that an exported actor samples with
       the same operators). The constraint binds the skip ratio of the *sampled* skip lengths, so this is the rule
       whose deployed skip ratio is the trained one in expectation; the mode and the mean deploy a different skip
@@ -78,7 +82,7 @@ def deterministic_skip_length(skip_logits: th.Tensor, rule: str = "mode") -> th.
       skips nothing, its samples skip more than half of the states).
 
     :param skip_logits: Logits of ``pi_k``, shape ``(batch, K + 1)``
-    :param rule: ``"mode"``, ``"mean"`` or ``"sample"``
+    :param rule: ``"mode"``, ``"mean"``, ``"median"`` or ``"sample"``
     :return: Skip lengths, int64 of shape ``(batch,)``
     """
     if rule == "mode":
@@ -87,6 +91,10 @@ def deterministic_skip_length(skip_logits: th.Tensor, rule: str = "mode") -> th.
         skip_values = th.arange(skip_logits.shape[1], device=skip_logits.device, dtype=skip_logits.dtype)
         expected = (th.softmax(skip_logits, dim=1) * skip_values).sum(dim=1)
         return th.floor(expected + 0.5).long()
+    if rule == "median":
+        # the first index whose cumulative probability reaches 1/2 (the last one always does: it is 1 up to rounding)
+        reached = th.cumsum(th.softmax(skip_logits, dim=1), dim=1) >= 0.5
+        return th.argmax(reached.to(th.int8), dim=1)
     if rule == "sample":
         uniform = th.rand_like(skip_logits).clamp(min=1e-20, max=1.0 - 1e-7)
         return th.argmax(skip_logits - th.log(-th.log(uniform)), dim=1)

@@ -149,8 +149,8 @@ class LazyActorCriticPolicy(ActorCriticPolicy):
         of shape ``(latent_dim_pi, action_dim)``) the actor latent only
     :param deterministic_skip: The skip length of the deterministic policy (``predict(deterministic=True)``, the
         deployment runner and the exported actor): ``"mode"`` (argmax of ``pi_k``), ``"sample"`` (drawn from
-        ``pi_k``) or ``"mean"`` (the expected skip length, rounded); the action is the mode given that k (see
-        :func:`sb3_lazyact.common.distributions.deterministic_skip_length`)
+        ``pi_k``), ``"mean"`` (the expected skip length, rounded) or ``"median"`` (the median of ``pi_k``); the action
+        is the mode given that k (see :func:`sb3_lazyact.common.distributions.deterministic_skip_length`)
     :param kwargs: The other arguments of SB3's ``ActorCriticPolicy``
     """
 
