@@ -67,6 +67,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # seldom samples; where the likeliest single length is 0 but most of the mass is on longer ones it skips, where the
     # mode does not (mode_rule deployed under the band on Acrobot at eps 0.5)
     "median_rule": dict(policy_kwargs=dict(deterministic_skip="median")),
+    # the same with the calibrated measure: median_rule deployed under the band on Acrobot at eps 0.5 (0.348) while
+    # its measure, the median at the training states, read above the band (alpha -1.59)
+    "calibrated_median_rule": dict(alpha_measure="calibrated", policy_kwargs=dict(deterministic_skip="median")),
     # candidate measure (LazyMAPPO's default): the deployed ratio at the training states plus its running offset to
     # episodes the deployed policy plays itself, on 10 % of the steps trained
     "calibrated": dict(alpha_measure="calibrated"),
