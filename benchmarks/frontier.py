@@ -11,7 +11,14 @@ MinAtar), for the same budget of primitive steps:
   ``predict(deterministic=True)``;
 - **PPO with a fixed repeat n** (every action held for n primitive steps, skip ratio ``1 - 1/n``): the same
   baseline fine-tuned on the repeated env with the same PPO settings and ``gamma^n`` per decision until it has
-  run the same number of primitive steps (n = 1 is plain PPO given the same extra budget);
+  run the same number of primitive steps (n = 1 is plain PPO given the same extra budget). Its ``n_steps`` and
+  ``batch_size`` count decisions, as a user running PPO on a frame-skipped env keeps them, so a rollout spans n
+  times the primitive steps of the baseline's and the run makes 1/n of its gradient steps per primitive step;
+- **PPO with a fixed repeat n and LazyPPO's rollout** (``--converted-repeats``): the same, with the rollout and
+  mini-batch LazyPPO's ``from_ppo`` gets at the same skip ratio (``decisions_at_target(ppo.n_steps,
+  ppo.batch_size, 1 - 1/n)``, the settings given in ``FINETUNE_PPO_SETTINGS`` as they are, in decisions, as
+  LazyPPO takes them): both then span the same primitive steps per rollout and make the same number of gradient
+  steps per primitive step;
 - **TempoDQN** (TempoRL, the action repeat learned by a skip Q-network) trained from scratch with rl-zoo's DQN
   hyperparameters of the task for rl-zoo's DQN budget (it is not a fine-tuning method), if rl-zoo has them.
 
@@ -47,6 +54,7 @@ from benchmarks.baselines import load_baseline, paths, zoo_hyperparameters
 from benchmarks.common import RESULTS_DIR, env_source, write_results
 from benchmarks.constraint_defaults import BUDGETS, EVAL_EPISODES, eval_env, normalised, run_cell
 from sb3_lazyact import evaluate_lazy_policy
+from sb3_lazyact.common.semi_mdp import decisions_at_target, rollout_batch_size
 from sb3_lazyact.quickstart import FINETUNE_KWARGS
 
 # Per task, the PPO settings of the fine-tuning where they are not the baseline's (``from_ppo`` inherits the rest);
@@ -55,6 +63,8 @@ FINETUNE_PPO_SETTINGS: dict[str, dict[str, Any]] = {"CartPole-v1": FINETUNE_KWAR
 TARGETS = (0.5, 0.7, 0.8, 0.85)
 REPEATS = (2, 3, 5, 7)
 CELL_DIR = RESULTS_DIR / "frontier_cells"
+# the two fixed-repeat baselines: the PPO's settings per decision, and LazyPPO's rollout at the same skip ratio
+REPEAT_KINDS = ("repeat", "repeat_converted")
 
 
 class FixedRepeat(gym.Wrapper):
@@ -124,12 +134,32 @@ def baseline_scores(task: str, seed: int) -> tuple[float, float]:
     return float(result["mean_reward"]), float(record["random_score"])
 
 
-def repeat_cell(task: str, repeat: int, seed: int, budget: int) -> dict[str, Any]:
-    """Fine-tune the baseline with a fixed repeat for ``budget`` primitive steps and evaluate it."""
+def repeat_settings(task: str, ppo: PPO, repeat: int, n_envs: int, converted: bool) -> dict[str, Any]:
+    """
+    The PPO settings of a fixed-repeat cell: the task's fine-tuning settings and ``gamma^n``; with ``converted``
+    also the rollout and mini-batch that ``LazyPPO.from_ppo`` derives at the skip ratio ``1 - 1/n`` where the
+    fine-tuning settings do not give them.
+    """
+    settings = {**FINETUNE_PPO_SETTINGS.get(task, {}), "gamma": float(ppo.gamma) ** repeat}
+    if converted:
+        n_steps, batch_size = decisions_at_target(ppo.n_steps, ppo.batch_size, 1.0 - 1.0 / repeat)
+        if "batch_size" not in settings:
+            settings["batch_size"] = rollout_batch_size(batch_size, settings.get("n_steps", n_steps), n_envs)
+        settings.setdefault("n_steps", n_steps)
+    return settings
+
+
+def repeat_cell(task: str, repeat: int, seed: int, budget: int, converted: bool = False) -> dict[str, Any]:
+    """
+    Fine-tune the baseline with a fixed repeat for ``budget`` primitive steps and evaluate it.
+
+    :param converted: Give it LazyPPO's rollout and mini-batch at the same skip ratio (see :func:`repeat_settings`)
+    """
     hyperparameters = zoo_hyperparameters(task)
     ppo, _ = load_baseline(task, seed=0)
-    env = with_baseline_normalisation(task, repeat_env(task, int(hyperparameters.get("n_envs", 1)), seed, repeat))
-    settings = {**FINETUNE_PPO_SETTINGS.get(task, {}), "gamma": float(ppo.gamma) ** repeat}
+    n_envs = int(hyperparameters.get("n_envs", 1))
+    env = with_baseline_normalisation(task, repeat_env(task, n_envs, seed, repeat))
+    settings = repeat_settings(task, ppo, repeat, n_envs, converted)
     model = PPO.load(str(paths(task, 0)[0]), env=env, device="cpu", seed=seed, custom_objects=settings)
     counter = PrimitiveBudget(budget)
     start = time.perf_counter()
@@ -143,8 +173,10 @@ def repeat_cell(task: str, repeat: int, seed: int, budget: int) -> dict[str, Any
     decisions = sum(int(np.ceil(length / repeat)) for length in lengths)
     steps = int(np.sum(lengths))
     return {
-        "kind": "repeat",
+        "kind": "repeat_converted" if converted else "repeat",
         "repeat": repeat,
+        "n_steps": int(model.n_steps),
+        "batch_size": int(model.batch_size),
         "score": float(np.mean(returns)),
         "skip_ratio": 1.0 - decisions / steps,
         "train_primitive_steps": counter.primitive_steps,
@@ -226,8 +258,24 @@ def commit() -> str:
 
 
 def cell_path(job: dict[str, Any]) -> Path:
-    parameter = {"lazy": f"eps{job.get('eps')}", "repeat": f"n{job.get('repeat')}", "tempo": "tempo"}[job["kind"]]
+    parameter = {
+        "lazy": f"eps{job.get('eps')}",
+        "repeat": f"n{job.get('repeat')}",
+        "repeat_converted": f"n{job.get('repeat')}converted",
+        "tempo": "tempo",
+    }[job["kind"]]
     return CELL_DIR / f"{job['task'].replace('/', '_')}_{parameter}_seed{job['seed']}.json"
+
+
+def method_name(cell: dict[str, Any]) -> str:
+    """:return: The method of a cell (or of a summary row, with its ``parameter``) as the tables name it"""
+    parameter = cell.get("eps", cell.get("repeat", cell.get("parameter")))
+    return {
+        "lazy": f"LazyPPO eps {parameter}",
+        "repeat": f"PPO repeat {parameter}",
+        "repeat_converted": f"PPO repeat {parameter}, LazyPPO's rollout",
+        "tempo": "TempoDQN",
+    }[cell["kind"]]
 
 
 def run_job(job: dict[str, Any]) -> dict[str, Any]:
@@ -236,8 +284,8 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     task, seed, budget = job["task"], job["seed"], job["budget"]
     if job["kind"] == "lazy":
         result = lazy_cell(task, job["eps"], seed, budget)
-    elif job["kind"] == "repeat":
-        result = repeat_cell(task, job["repeat"], seed, budget)
+    elif job["kind"] in REPEAT_KINDS:
+        result = repeat_cell(task, job["repeat"], seed, budget, converted=job["kind"] == "repeat_converted")
     else:
         result = tempo_cell(task, seed)
     result.update(task=task, seed=seed, budget=result.get("budget", budget), commit=job["commit"])
@@ -245,7 +293,7 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
         result["ppo_settings"] = repr(FINETUNE_PPO_SETTINGS.get(task, {}))
     CELL_DIR.mkdir(parents=True, exist_ok=True)
     cell_path(job).write_text(json.dumps(result, default=float) + "\n")
-    label = {"lazy": f"eps {job.get('eps')}", "repeat": f"repeat {job.get('repeat')}", "tempo": "TempoDQN"}[job["kind"]]
+    label = method_name(job)
     print(
         f"{task} seed {seed} {label}: score {result['score']:.1f}, skip ratio {result['skip_ratio']:.3f} "
         f"({result['train_seconds']:.0f} s)",
@@ -291,13 +339,14 @@ def summarise(task: str, cells: list[dict[str, Any]], scores: dict[int, tuple[fl
     lazy_spread = [(row["skip_ratio"], row["normalised_std"]) for row in lazy_rows]
     comparisons = []
     for row in rows:
-        if row["kind"] != "repeat" or row["parameter"] == 1:
+        if row["kind"] not in REPEAT_KINDS or row["parameter"] == 1:
             continue
         lazy_score = interpolate(lazy_points, row["skip_ratio"])
         # seed noise of the comparison: the larger spread over seeds of the two sides
         lazy_std = interpolate(lazy_spread, row["skip_ratio"]) or 0.0
         comparisons.append(
             {
+                "kind": row["kind"],
                 "repeat": row["parameter"],
                 "skip_ratio": row["skip_ratio"],
                 "repeat_score": row["normalised"],
@@ -305,10 +354,24 @@ def summarise(task: str, cells: list[dict[str, Any]], scores: dict[int, tuple[fl
                 "noise": max(row["normalised_std"], lazy_std),
             }
         )
+    return {
+        "task": task,
+        "rows": rows,
+        "comparisons": comparisons,
+        "at_or_above": at_or_above([c for c in comparisons if c["kind"] == "repeat"]),
+        "at_or_above_converted": at_or_above([c for c in comparisons if c["kind"] == "repeat_converted"]),
+    }
+
+
+def at_or_above(comparisons: list[dict[str, Any]]) -> bool | None:
+    """
+    :return: Whether LazyPPO is at ("at": within the comparison's seed noise) or above the fixed repeat at every
+        skip ratio both reach; None where they share none
+    """
     compared = [c for c in comparisons if c["lazy_score"] is not None]
-    # "at" the fixed repeat: within the comparison's seed noise
-    at_or_above = all(c["lazy_score"] >= c["repeat_score"] - c["noise"] for c in compared) if compared else None
-    return {"task": task, "rows": rows, "comparisons": comparisons, "at_or_above": at_or_above}
+    if not compared:
+        return None
+    return all(c["lazy_score"] >= c["repeat_score"] - c["noise"] for c in compared)
 
 
 def plot(summary: dict[str, Any], cells: list[dict[str, Any]], path: Path) -> None:
@@ -318,7 +381,11 @@ def plot(summary: dict[str, Any], cells: list[dict[str, Any]], path: Path) -> No
     import matplotlib.pyplot as plt
 
     figure, axis = plt.subplots(figsize=(6, 4.2))
-    styles = {"lazy": ("LazyPPO (defaults, per eps)", "C0", "o-"), "repeat": ("PPO, fixed repeat n", "C1", "s--")}
+    styles = {
+        "lazy": ("LazyPPO (defaults, per eps)", "C0", "o-"),
+        "repeat": ("PPO, fixed repeat n", "C1", "s--"),
+        "repeat_converted": ("PPO, fixed repeat n, LazyPPO's rollout", "C3", "d-."),
+    }
     for kind, (label, colour, style) in styles.items():
         rows = sorted((row for row in summary["rows"] if row["kind"] == kind), key=lambda row: row["skip_ratio"])
         if not rows:
@@ -386,6 +453,21 @@ def rules_table(cells: list[dict[str, Any]], scores: dict[int, tuple[float, floa
     return lines
 
 
+def verdict_text(verdict: bool | None, comparisons: list[dict[str, Any]], baseline: str, at: str) -> str:
+    """:return: The sentence of one verdict (``at`` says what "at" means)"""
+    if verdict is None:
+        return f"LazyPPO's frontier is not comparable with {baseline} (no shared skip ratio)."
+    if verdict:
+        return f"LazyPPO's frontier is at or above {baseline} at every skip ratio both reach {at}."
+    compared = [c for c in comparisons if c["lazy_score"] is not None]
+    below = [c for c in compared if c["lazy_score"] < c["repeat_score"] - c["noise"]]
+    where = ", ".join(
+        f"repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}: {c['lazy_score']:.2f} against {c['repeat_score']:.2f})"
+        for c in below
+    )
+    return f"LazyPPO's frontier is below {baseline} at {where}, and at or above it at the other skip ratios both reach {at}."
+
+
 def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[int, tuple[float, float]]) -> str:
     task = summary["task"]
     budget = BUDGETS[task]
@@ -401,7 +483,8 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
         f"From the shipped PPO baseline, {budget} primitive steps of fine-tuning each, with {ppo_settings}"
         "every skip and multiplier knob LazyPPO's default: LazyPPO (`from_ppo(ppo, env, max_skip=9, "
         "target_skip_ratio=eps)`, deployed deterministically) and PPO with a fixed action repeat n (gamma^n per "
-        "decision); TempoDQN from scratch on rl-zoo's DQN budget. Deterministic "
+        "decision; its n_steps and batch_size per decision, and, where run, with LazyPPO's rollout and mini-batch at "
+        "the same skip ratio); TempoDQN from scratch on rl-zoo's DQN budget. Deterministic "
         f"evaluation on {EVAL_EPISODES} seeded episodes; normalised score (S - S_random) / (S_PPO - S_random), "
         "S_PPO the baseline's score on the same episodes.",
         "",
@@ -409,52 +492,44 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
         "|---|---|---|---|---|",
     ]
     for row in summary["rows"]:
-        name = {"lazy": f"LazyPPO eps {row['parameter']}", "repeat": f"PPO repeat {row['parameter']}", "tempo": "TempoDQN"}[
-            row["kind"]
-        ]
+        name = method_name(row)
         band = f"{row['in_band']}/{len(row['seeds'])}" if row["kind"] == "lazy" else ""
         lines.append(
             f"| {name} | {len(row['seeds'])} | {row['skip_ratio']:.3f} +- {row['skip_ratio_std']:.3f} | "
             f"{row['normalised']:.2f} +- {row['normalised_std']:.2f} ({row['normalised_min']:.2f}) | {band} |"
         )
     lines += rules_table(cells, scores)
-    lines += ["", "At the fixed repeats' skip ratios (LazyPPO's frontier interpolated between its eps points):", ""]
-    for c in summary["comparisons"]:
-        lazy = (
-            "outside LazyPPO's range" if c["lazy_score"] is None else f"LazyPPO {c['lazy_score']:.2f} (noise {c['noise']:.2f})"
-        )
-        lines.append(
-            f"- repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}): fixed repeat {c['repeat_score']:.2f}, {lazy}"
-        )
     at = '("at": within the larger standard deviation over seeds of the two)'
-    if summary["at_or_above"] is None:
-        verdict = "LazyPPO's frontier is not comparable with the fixed repeat's (no shared skip ratio)."
-    elif summary["at_or_above"]:
-        verdict = f"LazyPPO's frontier is at or above the fixed repeat's at every skip ratio both reach {at}."
-    else:
-        compared = [c for c in summary["comparisons"] if c["lazy_score"] is not None]
-        below = [c for c in compared if c["lazy_score"] < c["repeat_score"] - c["noise"]]
-        where = ", ".join(
-            f"repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}: {c['lazy_score']:.2f} against {c['repeat_score']:.2f})"
-            for c in below
-        )
-        verdict = (
-            f"LazyPPO's frontier is below the fixed repeat's at {where}, and at or above it at the other skip ratios "
-            f"both reach {at}."
-        )
+    verdicts = []
+    for kind, key, baseline in (
+        ("repeat", "at_or_above", "the fixed repeat's"),
+        ("repeat_converted", "at_or_above_converted", "the fixed repeat's with LazyPPO's rollout"),
+    ):
+        comparisons = [c for c in summary["comparisons"] if c["kind"] == kind]
+        if not comparisons:
+            continue
+        lines += ["", f"At the skip ratios of {baseline} (LazyPPO's frontier interpolated between its eps points):", ""]
+        for c in comparisons:
+            lazy = (
+                "outside LazyPPO's range"
+                if c["lazy_score"] is None
+                else f"LazyPPO {c['lazy_score']:.2f} (noise {c['noise']:.2f})"
+            )
+            lines.append(
+                f"- repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}): fixed repeat {c['repeat_score']:.2f}, {lazy}"
+            )
+        verdicts.append(f"**Verdict against {baseline}:** {verdict_text(summary[key], comparisons, baseline, at)}")
+    lines += [""]
+    for verdict in verdicts:
+        lines += [verdict, ""]
     lines += [
-        "",
-        f"**Verdict:** {verdict}",
-        "",
         "Per seed:",
         "",
         "| method | seed | score | normalised | skip ratio | S_PPO / S_random | train s | commit |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for cell in sorted(cells, key=lambda c: (c["kind"], c.get("eps", c.get("repeat")) or 0, c["seed"])):
-        name = {"lazy": f"LazyPPO eps {cell.get('eps')}", "repeat": f"PPO repeat {cell.get('repeat')}", "tempo": "TempoDQN"}[
-            cell["kind"]
-        ]
+        name = method_name(cell)
         ppo_score, random_score = scores[cell["seed"]]
         lines.append(
             f"| {name} | {cell['seed']} | {cell['score']:.1f} | {cell['normalised']:.2f} | {cell['skip_ratio']:.3f} | "
@@ -470,6 +545,11 @@ def main() -> None:
     parser.add_argument("--targets", nargs="+", type=float, default=list(TARGETS))
     parser.add_argument("--repeats", nargs="+", type=int, default=list(REPEATS))
     parser.add_argument("--no-tempo", action="store_true", help="leave TempoDQN out")
+    parser.add_argument(
+        "--converted-repeats",
+        action="store_true",
+        help="also run the fixed repeats (n > 1) with LazyPPO's rollout and mini-batch at the same skip ratio",
+    )
     parser.add_argument("--workers", type=int, default=2, help="cells trained at once (one torch thread each)")
     parser.add_argument("--fresh", action="store_true", help="re-run cells that were kept from an earlier run")
     args = parser.parse_args()
@@ -480,12 +560,14 @@ def main() -> None:
             base = {"task": task, "seed": seed, "budget": BUDGETS[task], "commit": head}
             jobs += [{**base, "kind": "lazy", "eps": eps} for eps in args.targets]
             jobs += [{**base, "kind": "repeat", "repeat": n} for n in args.repeats]
+            if args.converted_repeats:
+                jobs += [{**base, "kind": "repeat_converted", "repeat": n} for n in args.repeats if n > 1]
             if not args.no_tempo and has_zoo_dqn(task):
                 jobs.append({**base, "kind": "tempo"})
     todo = [job for job in jobs if args.fresh or not cell_path(job).exists()]
     print(f"{len(jobs)} cells, {len(jobs) - len(todo)} kept from earlier runs, {len(todo)} to run", flush=True)
     # the longest cells first, so that the two workers finish together
-    todo.sort(key=lambda job: {"lazy": 0, "tempo": 1, "repeat": 2}[job["kind"]])
+    todo.sort(key=lambda job: {"lazy": 0, "tempo": 1, "repeat_converted": 2, "repeat": 3}[job["kind"]])
     if args.workers > 1 and len(todo) > 1:
         with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
             pool.map(run_job, todo, chunksize=1)
@@ -504,7 +586,11 @@ def main() -> None:
         stem = f"frontier_{task.replace('/', '_').replace('-', '_').lower()}"
         plot(summary, cells, RESULTS_DIR / f"{stem}.png")
         write_results(stem, markdown(summary, cells, scores), {"summary": summary, "cells": cells})
-        print(f"{task}: frontier {summary['at_or_above']}; table {stem}.md, plot {stem}.png", flush=True)
+        print(
+            f"{task}: frontier {summary['at_or_above']} (LazyPPO's rollout: {summary['at_or_above_converted']}); "
+            f"table {stem}.md, plot {stem}.png",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":
