@@ -138,6 +138,45 @@ def test_frontier_verdict_compares_at_the_fixed_repeats_skip_ratios():
     assert outside["at_or_above"] is None
 
 
+def test_frontier_gives_each_fixed_repeat_baseline_its_own_verdict():
+    from benchmarks.frontier import markdown, summarise
+
+    scores = {0: (100.0, 0.0), 1: (100.0, 0.0)}
+    lazy = [frontier_cell("lazy", eps, seed, score, eps) for seed in (0, 1) for eps, score in ((0.5, 100.0), (0.8, 40.0))]
+    # the per-decision repeat 3 is under LazyPPO's frontier, the one with LazyPPO's rollout above it
+    repeats = [frontier_cell("repeat", 3, s, 50.0, 2 / 3) for s in (0, 1)]
+    converted = [frontier_cell("repeat_converted", 3, s, 80.0, 2 / 3) for s in (0, 1)]
+    for cell in lazy + repeats + converted:
+        cell.update(train_seconds=1.0, commit="abc")
+    summary = summarise("T", lazy + repeats + converted, scores)
+    assert (summary["at_or_above"], summary["at_or_above_converted"]) == (True, False)
+    assert summarise("T", lazy + repeats, scores)["at_or_above_converted"] is None
+    text = markdown({**summary, "task": "CartPole-v1"}, lazy + repeats + converted, scores)
+    assert "**Verdict against the fixed repeat's:** LazyPPO's frontier is at or above" in text
+    assert "**Verdict against the fixed repeat's with LazyPPO's rollout:** LazyPPO's frontier is below" in text
+    assert "| PPO repeat 3, LazyPPO's rollout | 0 | 80.0 |" in text
+
+
+def test_converted_repeat_gets_lazy_ppos_rollout_at_the_same_skip_ratio():
+    from types import SimpleNamespace
+
+    from benchmarks.frontier import FINETUNE_PPO_SETTINGS, repeat_settings
+
+    ppo = SimpleNamespace(n_steps=128, batch_size=256, gamma=0.99)
+    # repeat 5 is skip ratio 0.8: LazyPPO's from_ppo takes round(128 * 0.2) = 26 decisions and a mini-batch of 51
+    assert repeat_settings("Acrobot-v1", ppo, 5, 8, converted=True) == {"gamma": 0.99**5, "n_steps": 26, "batch_size": 51}
+    assert repeat_settings("Acrobot-v1", ppo, 5, 8, converted=False) == {"gamma": 0.99**5}
+    # a rollout too small for the mini-batch caps it, as from_ppo does (8 x 2 decisions)
+    assert repeat_settings("Acrobot-v1", SimpleNamespace(n_steps=8, batch_size=64, gamma=0.9), 5, 8, True)["batch_size"] == 13
+    assert repeat_settings("Acrobot-v1", SimpleNamespace(n_steps=8, batch_size=64, gamma=0.9), 5, 1, True)["batch_size"] == 2
+    # settings the task gives explicitly (CartPole's, in decisions) are LazyPPO's too: kept as they are
+    explicit = repeat_settings("CartPole-v1", ppo, 5, 8, converted=True)
+    assert (explicit["n_steps"], explicit["batch_size"]) == (
+        FINETUNE_PPO_SETTINGS["CartPole-v1"]["n_steps"],
+        FINETUNE_PPO_SETTINGS["CartPole-v1"]["batch_size"],
+    )
+
+
 def test_pistonball_benchmark_trains_both_models_and_counts_agent_steps():
     pytest.importorskip("pymunk", reason="pistonball needs pettingzoo[butterfly]")
     import numpy as np
