@@ -456,16 +456,19 @@ def rules_table(cells: list[dict[str, Any]], scores: dict[int, tuple[float, floa
 def verdict_text(verdict: bool | None, comparisons: list[dict[str, Any]], baseline: str, at: str) -> str:
     """:return: The sentence of one verdict (``at`` says what "at" means)"""
     if verdict is None:
-        return f"LazyPPO's frontier is not comparable with {baseline} (no shared skip ratio)."
+        return f"LazyPPO's frontier is not comparable with that of {baseline} (no shared skip ratio)."
     if verdict:
-        return f"LazyPPO's frontier is at or above {baseline} at every skip ratio both reach {at}."
+        return f"LazyPPO's frontier is at or above that of {baseline} at every skip ratio both reach {at}."
     compared = [c for c in comparisons if c["lazy_score"] is not None]
     below = [c for c in compared if c["lazy_score"] < c["repeat_score"] - c["noise"]]
     where = ", ".join(
         f"repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}: {c['lazy_score']:.2f} against {c['repeat_score']:.2f})"
         for c in below
     )
-    return f"LazyPPO's frontier is below {baseline} at {where}, and at or above it at the other skip ratios both reach {at}."
+    return (
+        f"LazyPPO's frontier is below that of {baseline} at {where}, and at or above it at the other skip ratios both "
+        f"reach {at}."
+    )
 
 
 def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[int, tuple[float, float]]) -> str:
@@ -502,13 +505,13 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
     at = '("at": within the larger standard deviation over seeds of the two)'
     verdicts = []
     for kind, key, baseline in (
-        ("repeat", "at_or_above", "the fixed repeat's"),
-        ("repeat_converted", "at_or_above_converted", "the fixed repeat's with LazyPPO's rollout"),
+        ("repeat", "at_or_above", "the fixed repeat"),
+        ("repeat_converted", "at_or_above_converted", "the fixed repeat with LazyPPO's rollout"),
     ):
         comparisons = [c for c in summary["comparisons"] if c["kind"] == kind]
         if not comparisons:
             continue
-        lines += ["", f"At the skip ratios of {baseline} (LazyPPO's frontier interpolated between its eps points):", ""]
+        lines += ["", f"Against {baseline}, at its skip ratios (LazyPPO's frontier interpolated between its eps points):", ""]
         for c in comparisons:
             lazy = (
                 "outside LazyPPO's range"

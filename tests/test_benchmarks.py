@@ -152,8 +152,8 @@ def test_frontier_gives_each_fixed_repeat_baseline_its_own_verdict():
     assert (summary["at_or_above"], summary["at_or_above_converted"]) == (True, False)
     assert summarise("T", lazy + repeats, scores)["at_or_above_converted"] is None
     text = markdown({**summary, "task": "CartPole-v1"}, lazy + repeats + converted, scores)
-    assert "**Verdict against the fixed repeat's:** LazyPPO's frontier is at or above" in text
-    assert "**Verdict against the fixed repeat's with LazyPPO's rollout:** LazyPPO's frontier is below" in text
+    assert "**Verdict against the fixed repeat:** LazyPPO's frontier is at or above that of the fixed repeat" in text
+    assert "**Verdict against the fixed repeat with LazyPPO's rollout:** LazyPPO's frontier is below that of" in text
     assert "| PPO repeat 3, LazyPPO's rollout | 0 | 80.0 |" in text
 
 
