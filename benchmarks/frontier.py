@@ -363,15 +363,19 @@ def summarise(task: str, cells: list[dict[str, Any]], scores: dict[int, tuple[fl
     }
 
 
+def is_below(comparison: dict[str, Any]) -> bool:
+    """:return: Whether LazyPPO is below the fixed repeat at its skip ratio by more than the comparison's seed noise"""
+    return comparison["lazy_score"] is not None and comparison["lazy_score"] < comparison["repeat_score"] - comparison["noise"]
+
+
 def at_or_above(comparisons: list[dict[str, Any]]) -> bool | None:
     """
     :return: Whether LazyPPO is at ("at": within the comparison's seed noise) or above the fixed repeat at every
         skip ratio both reach; None where they share none
     """
-    compared = [c for c in comparisons if c["lazy_score"] is not None]
-    if not compared:
+    if all(c["lazy_score"] is None for c in comparisons):
         return None
-    return all(c["lazy_score"] >= c["repeat_score"] - c["noise"] for c in compared)
+    return not any(is_below(c) for c in comparisons)
 
 
 def plot(summary: dict[str, Any], cells: list[dict[str, Any]], path: Path) -> None:
@@ -453,14 +457,14 @@ def rules_table(cells: list[dict[str, Any]], scores: dict[int, tuple[float, floa
     return lines
 
 
-def verdict_text(verdict: bool | None, comparisons: list[dict[str, Any]], baseline: str, at: str) -> str:
-    """:return: The sentence of one verdict (``at`` says what "at" means)"""
+def verdict_text(comparisons: list[dict[str, Any]], baseline: str, at: str) -> str:
+    """:return: The sentence of the verdict (:func:`at_or_above`) against one baseline (``at`` says what "at" means)"""
+    verdict = at_or_above(comparisons)
     if verdict is None:
         return f"LazyPPO's frontier is not comparable with that of {baseline} (no shared skip ratio)."
     if verdict:
         return f"LazyPPO's frontier is at or above that of {baseline} at every skip ratio both reach {at}."
-    compared = [c for c in comparisons if c["lazy_score"] is not None]
-    below = [c for c in compared if c["lazy_score"] < c["repeat_score"] - c["noise"]]
+    below = [c for c in comparisons if is_below(c)]
     where = ", ".join(
         f"repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}: {c['lazy_score']:.2f} against {c['repeat_score']:.2f})"
         for c in below
@@ -504,10 +508,7 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
     lines += rules_table(cells, scores)
     at = '("at": within the larger standard deviation over seeds of the two)'
     verdicts = []
-    for kind, key, baseline in (
-        ("repeat", "at_or_above", "the fixed repeat"),
-        ("repeat_converted", "at_or_above_converted", "the fixed repeat with LazyPPO's rollout"),
-    ):
+    for kind, baseline in (("repeat", "the fixed repeat"), ("repeat_converted", "the fixed repeat with LazyPPO's rollout")):
         comparisons = [c for c in summary["comparisons"] if c["kind"] == kind]
         if not comparisons:
             continue
@@ -521,7 +522,7 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
             lines.append(
                 f"- repeat {c['repeat']} (skip ratio {c['skip_ratio']:.3f}): fixed repeat {c['repeat_score']:.2f}, {lazy}"
             )
-        verdicts.append(f"**Verdict against {baseline}:** {verdict_text(summary[key], comparisons, baseline, at)}")
+        verdicts.append(f"**Verdict against {baseline}:** {verdict_text(comparisons, baseline, at)}")
     lines += [""]
     for verdict in verdicts:
         lines += [verdict, ""]
