@@ -15,8 +15,8 @@ MinAtar), for the same budget of primitive steps:
   ``batch_size`` count decisions, as a user running PPO on a frame-skipped env keeps them, so a rollout spans n
   times the primitive steps of the baseline's and the run makes 1/n of its gradient steps per primitive step;
 - **PPO with a fixed repeat n and LazyPPO's rollout** (``--converted-repeats``): the same, with the rollout and
-  mini-batch LazyPPO's ``from_ppo`` gets at the same skip ratio (``decisions_at_target(ppo.n_steps,
-  ppo.batch_size, 1 - 1/n)``, the settings given in ``FINETUNE_PPO_SETTINGS`` as they are, in decisions, as
+  mini-batch LazyPPO's ``from_ppo`` gets at the same skip ratio (``converted_rollout(ppo.n_steps,
+  ppo.batch_size, 1 - 1/n, ...)``, the settings given in ``FINETUNE_PPO_SETTINGS`` as they are, in decisions, as
   LazyPPO takes them): both then span the same primitive steps per rollout and make the same number of gradient
   steps per primitive step;
 - **TempoDQN** (TempoRL, the action repeat learned by a skip Q-network) trained from scratch with rl-zoo's DQN
@@ -54,7 +54,7 @@ from benchmarks.baselines import load_baseline, paths, zoo_hyperparameters
 from benchmarks.common import RESULTS_DIR, env_source, write_results
 from benchmarks.constraint_defaults import BUDGETS, EVAL_EPISODES, eval_env, normalised, run_cell
 from sb3_lazyact import evaluate_lazy_policy
-from sb3_lazyact.common.semi_mdp import decisions_at_target, rollout_batch_size
+from sb3_lazyact.common.semi_mdp import converted_rollout
 from sb3_lazyact.quickstart import FINETUNE_KWARGS
 
 # Per task, the PPO settings of the fine-tuning where they are not the baseline's (``from_ppo`` inherits the rest);
@@ -142,10 +142,9 @@ def repeat_settings(task: str, ppo: PPO, repeat: int, n_envs: int, converted: bo
     """
     settings = {**FINETUNE_PPO_SETTINGS.get(task, {}), "gamma": float(ppo.gamma) ** repeat}
     if converted:
-        n_steps, batch_size = decisions_at_target(ppo.n_steps, ppo.batch_size, 1.0 - 1.0 / repeat)
-        if "batch_size" not in settings:
-            settings["batch_size"] = rollout_batch_size(batch_size, settings.get("n_steps", n_steps), n_envs)
-        settings.setdefault("n_steps", n_steps)
+        settings["n_steps"], settings["batch_size"] = converted_rollout(
+            ppo.n_steps, ppo.batch_size, 1.0 - 1.0 / repeat, n_envs, settings
+        )
     return settings
 
 

@@ -8,6 +8,7 @@ from torch import nn
 from sb3_lazyact import evaluate_lazy_policy
 from sb3_lazyact.common.semi_mdp import (
     bootstrap_truncation,
+    converted_rollout,
     decision_cost,
     decisions_at_target,
     decisions_per_rollout,
@@ -86,6 +87,16 @@ def test_rollout_batch_size_caps_at_the_rollout():
     assert rollout_batch_size(51, 6, 8) == 48  # CartPole's 256 of 8 x 32 at eps 0.8
     assert rollout_batch_size(40, 6, 8) == 40
     assert rollout_batch_size(51, 1, 1) == 2
+
+
+def test_converted_rollout_keeps_given_settings_and_caps_the_converted_batch():
+    # CartPole's rl-zoo PPO (32 steps, 256 per mini-batch) on 8 envs at eps 0.8: 6 decisions, 51 capped at 48
+    assert converted_rollout(32, 256, 0.8, 8, {}) == (6, 48)
+    # a given n_steps is taken as it is (decisions), and the converted mini-batch is capped at its rollout
+    assert converted_rollout(32, 256, 0.8, 8, {"n_steps": 4}) == (4, 32)
+    # a given mini-batch is never capped or converted
+    assert converted_rollout(32, 256, 0.8, 8, {"n_steps": 64, "batch_size": 1000}) == (64, 1000)
+    assert converted_rollout(2048, 64, 0.0, 1, {"learning_rate": 1e-3}) == (2048, 64)
 
 
 def test_heads_freeze_the_body_and_the_skip_head_gets_its_own_group():

@@ -6,7 +6,8 @@ cost and bootstrap work elementwise on floats and numpy arrays alike and keep th
 happens here).
 """
 
-from typing import TypeVar
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -98,3 +99,25 @@ def rollout_batch_size(batch_size: int, n_steps: int, n_streams: int) -> int:
     :return: ``min(batch_size, max(2, n_steps * n_streams))``
     """
     return min(batch_size, max(2, n_steps * n_streams))
+
+
+def converted_rollout(
+    primitive_steps: int, batch_size: int, target_skip_ratio: float, n_streams: int, given: Mapping[str, Any]
+) -> tuple[int, int]:
+    """
+    The rollout and mini-batch ``LazyPPO.from_ppo`` derives from a PPO's: ``n_steps`` and ``batch_size`` as the
+    caller gives them (in decisions), else converted by :func:`decisions_at_target`, the converted mini-batch capped
+    at the rollout (:func:`rollout_batch_size`, on the ``n_steps`` used).
+
+    :param primitive_steps: The PPO's ``n_steps``
+    :param batch_size: The PPO's ``batch_size``
+    :param target_skip_ratio: eps
+    :param n_streams: Decision streams of a rollout (envs)
+    :param given: The caller's settings, which may hold ``n_steps`` and ``batch_size``
+    :return: ``(n_steps, batch_size)`` in decisions
+    """
+    n_steps, converted_batch_size = decisions_at_target(primitive_steps, batch_size, target_skip_ratio)
+    n_steps = given.get("n_steps", n_steps)
+    if "batch_size" in given:
+        return n_steps, given["batch_size"]
+    return n_steps, rollout_batch_size(converted_batch_size, n_steps, n_streams)

@@ -54,7 +54,13 @@ from sb3_lazyact.common.lagrangian import (
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import action_mask_size, get_action_masks, is_masking_supported
 from sb3_lazyact.common.policies import LazyActorCriticPolicy, check_sde_action, default_skip_initialisation
-from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_at_target, rollout_batch_size
+from sb3_lazyact.common.semi_mdp import (
+    bootstrap_truncation,
+    converted_rollout,
+    decision_cost,
+    decisions_at_target,
+    rollout_batch_size,
+)
 from sb3_lazyact.common.training import (
     LazyAlgorithmMixin,
     PrimitiveStepProgressBar,
@@ -1010,11 +1016,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                     "the PPO model's env is a VecEnv of plain envs, which cannot be re-wrapped: pass env= "
                     "(an env id, a gymnasium env or sb3_lazyact.make_lazy_vec_env(...))"
                 )
-        # PPO's n_steps counts primitive steps, LazyPPO's decisions: at the target a decision spans 1 / (1 - eps)
+        check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
         inherited: dict[str, Any] = {name: getattr(ppo_model, name) for name in PPO_INHERITED_ARGUMENTS}
-        inherited["n_steps"], inherited["batch_size"] = decisions_at_target(
-            ppo_model.n_steps, ppo_model.batch_size, check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
-        )
         inherited.update(kwargs)
         policy_kwargs = dict(ppo_model.policy_kwargs)
         policy_kwargs.update(inherited.pop("policy_kwargs", None) or {})
@@ -1024,8 +1027,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             policy_kwargs["initial_skip_ratio"] = initial_skip_ratio
         policy_kwargs.setdefault("ortho_init", ppo_policy.ortho_init)
         env = cls.make_lazy_env(env, max_skip, inherited["gamma"])
-        if "batch_size" not in kwargs:
-            inherited["batch_size"] = rollout_batch_size(inherited["batch_size"], inherited["n_steps"], env.num_envs)
+        # PPO's n_steps counts primitive steps, LazyPPO's decisions: at the target a decision spans 1 / (1 - eps)
+        inherited["n_steps"], inherited["batch_size"] = converted_rollout(
+            ppo_model.n_steps, ppo_model.batch_size, target_skip_ratio, env.num_envs, kwargs
+        )
         ppo_normalizer = ppo_model.get_vec_normalize_env()
         if ppo_normalizer is not None and ppo_normalizer.norm_obs:
             env = _carry_observation_statistics(ppo_normalizer, env)
