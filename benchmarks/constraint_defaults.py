@@ -20,6 +20,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.utils import LinearSchedule
 
 from benchmarks.baselines import load_baseline, zoo_hyperparameters
 from benchmarks.common import env_source, write_results
@@ -87,6 +88,14 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # both: damped_strong_p kept MinAtar's score but deployed under the band on Acrobot at eps 0.5, where its measure
     # (the deployed rule at the training states) read the ratio higher than the deployed policy's own episodes
     "calibrated_damped_strong_p": dict(alpha_measure="calibrated", alpha_kp=4.0, alpha_lr=1.0),
+    # candidate (the "anneal the skip entropy so the sampled policy converges to its mode"): a skip entropy
+    # penalty that grows linearly from 0 at the start of learn() to 0.03 at its end. The skip head starts at the
+    # maximum-entropy pi_k at the target and, inside the band (alpha near 0), nothing concentrates it: the policy
+    # trains on random holds that the deployed policy (one length per state) never takes, and the rules disagree
+    # (MinAtar at eps 0.5: mode 0.89, rounded mean 0.69). The median rule concentrated pi_k and kept MinAtar's
+    # score, but by forcing one length on every state (CartPole at eps 0.8 fell to the fixed repeat's 0.73); the
+    # penalty concentrates pi_k within each state and leaves the length to vary between states
+    "skip_entropy_anneal": dict(skip_ent_coef=LinearSchedule(0.0, -0.03, 1.0)),
 }
 
 

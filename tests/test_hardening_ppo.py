@@ -116,7 +116,7 @@ def test_another_lagrangian_callback_in_callback_is_refused():
         (dict(alpha_kp=float("nan")), r"alpha_kp must be a finite float >= 0.*got nan"),
         (dict(cost_vf_coef=float("nan")), r"cost_vf_coef must be a finite float >= 0.*got nan"),
         (dict(ent_coef=-0.1), r"ent_coef must be a finite float >= 0.*got -0.1"),
-        (dict(skip_ent_coef=float("inf")), r"skip_ent_coef must be a finite float >= 0"),
+        (dict(skip_ent_coef=float("inf")), r"skip_ent_coef must be a finite float .*or a schedule.*got inf"),
         (dict(learning_rate=float("nan")), r"learning_rate must be a finite float >= 0.*got nan"),
         (dict(clip_range=float("inf")), r"clip_range must be a finite float > 0"),
         (dict(max_grad_norm=0), r"max_grad_norm must be a finite float > 0"),

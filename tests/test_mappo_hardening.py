@@ -641,7 +641,7 @@ def env_fn_that_must_not_run() -> ParallelEnv:
         ("clip_range", float("inf")),
         ("ent_coef", -0.01),
         ("ent_coef", float("nan")),
-        ("skip_ent_coef", -1.0),
+        ("skip_ent_coef", float("nan")),
         ("skip_ent_coef", float("inf")),
         ("vf_coef", float("inf")),
         ("vf_coef", -0.5),

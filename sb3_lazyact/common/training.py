@@ -1,7 +1,7 @@
 """What every lazy algorithm trains and logs: the arguments it hands to SB3's ``OnPolicyAlgorithm`` and keeps,
 parameter groups, the multiplier's read-outs, ``lazyact/*``, and the SB3 ``learn`` entry point with its callbacks."""
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 import numpy as np
@@ -14,6 +14,7 @@ from torch import nn
 
 from sb3_lazyact.common.lagrangian import EVALUATION_SKIP_RATIO_MEASURES, LagrangianCallback, skip_ratio
 from sb3_lazyact.common.losses import LossCoefficients
+from sb3_lazyact.common.validation import skip_ent_coef_value
 
 SelfLazyAlgorithm = TypeVar("SelfLazyAlgorithm", bound="LazyAlgorithmMixin")
 
@@ -235,7 +236,7 @@ class LazyAlgorithmMixin:
     policy: Any
     trainable: str
     ent_coef: float
-    skip_ent_coef: float
+    skip_ent_coef: float | Callable[[float], float]
     vf_coef: float
     cost_vf_coef: float
     normalize_advantage: bool
@@ -351,6 +352,11 @@ class LazyAlgorithmMixin:
         """Decisions (network inferences; for several agents, actor rows: one per agent decision) made in training so far."""
         return self._num_decisions
 
+    @property
+    def current_skip_ent_coef(self) -> float:
+        """The skip entropy coefficient the next update uses: ``skip_ent_coef``, or its schedule's value now."""
+        return skip_ent_coef_value(self.skip_ent_coef, self._current_progress_remaining)  # type: ignore[attr-defined]
+
     def trainable_parameters(self) -> list[nn.Parameter]:
         """
         :return: The parameters the optimiser updates (see ``trainable``)
@@ -362,7 +368,7 @@ class LazyAlgorithmMixin:
         return LossCoefficients(
             clip_range,
             ent_coef=self.ent_coef,
-            skip_ent_coef=self.skip_ent_coef,
+            skip_ent_coef=self.current_skip_ent_coef,
             vf_coef=self.vf_coef,
             cost_vf_coef=self.cost_vf_coef,
             normalize_advantage=self.normalize_advantage,

@@ -1,7 +1,7 @@
 """Argument checks shared by LazyPPO and LazyMAPPO: each names the parameter, the value and what is allowed."""
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -70,6 +70,44 @@ def check_non_negative_float(name: str, value: Any, meaning: str = "") -> float:
     return float(value)
 
 
+def check_skip_ent_coef(value: Any) -> float | Callable[[float], float]:
+    """
+    Check the skip entropy coefficient: a finite float of either sign (a positive one rewards the entropy of
+    ``pi_k``, as SB3's ``ent_coef`` does for the action; a negative one penalises it, so that ``pi_k`` concentrates
+    on one skip length per state), or a schedule (a callable of the progress remaining, such as SB3's
+    ``LinearSchedule``), whose values are checked each time it is evaluated (:func:`skip_ent_coef_value`).
+
+    :param value: Value given by the user
+    :return: ``value`` as a float, or the schedule
+    """
+    if callable(value):
+        return value
+    if not _is_real(value) or not math.isfinite(value):
+        raise ValueError(
+            f"skip_ent_coef must be a finite float (> 0 rewards the skip entropy, < 0 penalises it) or a schedule "
+            f"(a callable of the progress remaining, e.g. stable_baselines3.common.utils.LinearSchedule), got {value!r}"
+        )
+    return float(value)
+
+
+def skip_ent_coef_value(skip_ent_coef: float | Callable[[float], float], progress_remaining: float) -> float:
+    """
+    :param skip_ent_coef: A coefficient checked by :func:`check_skip_ent_coef`
+    :param progress_remaining: SB3's progress remaining (1 at the start of ``learn``, 0 at its end)
+    :return: The coefficient at ``progress_remaining``
+    :raises ValueError: naming ``skip_ent_coef`` if a schedule returns something other than a finite float
+    """
+    if not callable(skip_ent_coef):
+        return float(skip_ent_coef)
+    value = skip_ent_coef(progress_remaining)
+    if not _is_real(value) or not math.isfinite(value):
+        raise ValueError(
+            f"the skip_ent_coef schedule {skip_ent_coef!r} returned {value!r} at progress remaining "
+            f"{progress_remaining}: it must return a finite float"
+        )
+    return float(value)
+
+
 def check_cost_settings(cost_type: Any, cost_horizon: Any) -> tuple[str, str]:
     """
     Check the decision-cost settings and their combination.
@@ -132,15 +170,15 @@ def check_ppo_arguments(
     bad value fails at construction with its name instead of deep inside torch (``n_epochs=0`` would leave
     ``train()`` without a loss, an infinite coefficient would turn the weights into NaN).
 
-    ``learning_rate``, ``clip_range`` and ``clip_range_vf`` may also be schedules (callables of the progress
-    remaining), which are not checked here.
+    ``learning_rate``, ``clip_range``, ``clip_range_vf`` and ``skip_ent_coef`` may also be schedules (callables of
+    the progress remaining), which are not checked here.
 
     :param learning_rate: Finite >= 0, or a schedule
     :param n_epochs: int >= 1
     :param gae_lambda: Float in [0, 1]
     :param clip_range: Finite > 0, or a schedule
     :param ent_coef: Finite >= 0
-    :param skip_ent_coef: Finite >= 0
+    :param skip_ent_coef: Finite, of either sign, or a schedule (see :func:`check_skip_ent_coef`)
     :param vf_coef: Finite >= 0
     :param cost_vf_coef: Finite >= 0
     :param max_grad_norm: Finite > 0
@@ -155,13 +193,9 @@ def check_ppo_arguments(
     check_int_at_least("n_epochs", n_epochs, 1, "passes over each rollout")
     if not _is_real(gae_lambda) or not 0.0 <= gae_lambda <= 1.0:
         raise ValueError(f"gae_lambda must be a float in [0, 1], got {gae_lambda!r}")
-    for name, value in (
-        ("ent_coef", ent_coef),
-        ("skip_ent_coef", skip_ent_coef),
-        ("vf_coef", vf_coef),
-        ("cost_vf_coef", cost_vf_coef),
-    ):
+    for name, value in (("ent_coef", ent_coef), ("vf_coef", vf_coef), ("cost_vf_coef", cost_vf_coef)):
         check_non_negative_float(name, value, "a loss coefficient")
+    check_skip_ent_coef(skip_ent_coef)
     check_positive_float("max_grad_norm", max_grad_norm)
     if target_kl is not None:
         check_positive_float("target_kl", target_kl)

@@ -44,6 +44,7 @@ from sb3_lazyact.common.validation import (
     check_lazy_settings,
     check_non_negative_float,
     check_positive_float,
+    check_skip_ent_coef,
 )
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, composite_action_space
 from sb3_lazyact.impala.actors import (
@@ -175,7 +176,8 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         policy-gradient advantage
     :param vtrace_c_bar: Truncation of V-trace's trace coefficients
     :param ent_coef: Entropy coefficient of the action factor
-    :param skip_ent_coef: Entropy coefficient of the skip factor
+    :param skip_ent_coef: Entropy coefficient of the skip factor: a float (< 0 penalises the entropy of ``pi_k``)
+        or a schedule of the progress remaining, as in :class:`sb3_lazyact.LazyPPO`
     :param vf_coef: Coefficient of the reward critic's loss
     :param cost_vf_coef: Coefficient of the cost critic's loss
     :param max_grad_norm: Clip of the gradient norm, over all parameters at once (IMPALA's 40). One step trains the
@@ -239,7 +241,7 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         vtrace_rho_bar: float = 1.0,
         vtrace_c_bar: float = 1.0,
         ent_coef: float = 0.01,
-        skip_ent_coef: float = 0.0,
+        skip_ent_coef: float | Schedule = 0.0,
         vf_coef: float = 0.5,
         cost_vf_coef: float = 0.5,
         max_grad_norm: float = 40.0,
@@ -280,13 +282,9 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         )
         if not callable(learning_rate):
             check_non_negative_float("learning_rate", learning_rate, "0 freezes the weights")
-        for name, value in (
-            ("ent_coef", ent_coef),
-            ("skip_ent_coef", skip_ent_coef),
-            ("vf_coef", vf_coef),
-            ("cost_vf_coef", cost_vf_coef),
-        ):
+        for name, value in (("ent_coef", ent_coef), ("vf_coef", vf_coef), ("cost_vf_coef", cost_vf_coef)):
             check_non_negative_float(name, value)
+        check_skip_ent_coef(skip_ent_coef)
         for name, value in (
             ("max_grad_norm", max_grad_norm),
             ("vtrace_rho_bar", vtrace_rho_bar),
@@ -698,6 +696,7 @@ class LazyIMPALA(LazyAlgorithmMixin, BaseAlgorithm):
         self.logger.record("train/value_loss", float(np.mean(losses.value_losses)))
         self.logger.record("train/entropy_loss", float(np.mean(losses.entropy_losses)))
         self.logger.record("train/skip_entropy_loss", float(np.mean(losses.skip_entropy_losses)))
+        self.logger.record("train/skip_ent_coef", coefficients.skip_ent_coef)
         self.logger.record("train/grad_norm", float(np.mean(grad_norms)))
         if losses.clip_fractions:
             self.logger.record("train/clip_fraction", float(np.mean(losses.clip_fractions)))

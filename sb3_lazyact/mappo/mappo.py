@@ -303,7 +303,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param gae_lambda: GAE lambda (over decisions)
     :param clip_range: PPO clipping
     :param ent_coef: Entropy coefficient of the action factor
-    :param skip_ent_coef: Entropy coefficient of the skip factor
+    :param skip_ent_coef: Entropy coefficient of the skip factor: a float (< 0 penalises the entropy of ``pi_k``)
+        or a schedule of the progress remaining, as in :class:`sb3_lazyact.LazyPPO`
     :param vf_coef: Reward value loss coefficient
     :param cost_vf_coef: Cost value loss coefficient
     :param max_grad_norm: Gradient clipping
@@ -356,7 +357,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         gae_lambda: float = 0.95,
         clip_range: float = 0.2,
         ent_coef: float = 0.01,
-        skip_ent_coef: float = 0.0,
+        skip_ent_coef: float | Schedule = 0.0,
         vf_coef: float = 0.5,
         cost_vf_coef: float = 0.5,
         max_grad_norm: float = 10.0,
@@ -1015,6 +1016,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.logger.record("train/value_loss", safe_mean(losses.value_losses))
         self.logger.record("train/entropy_loss", safe_mean(losses.entropy_losses))
         self.logger.record("train/skip_entropy_loss", safe_mean(losses.skip_entropy_losses))
+        self.logger.record("train/skip_ent_coef", coefficients.skip_ent_coef)
         self.logger.record("train/clip_fraction", safe_mean(losses.clip_fractions))
         self.logger.record("train/explained_variance", float(explained_variance(data["values"], data["returns"])))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")

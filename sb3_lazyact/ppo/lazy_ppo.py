@@ -192,7 +192,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         reward critic; ``"myopic"``: each decision is charged only its own cost (cost advantage
         ``c_t - C(s_t)``), so ending an episode never saves cost
     :param lagrangian_callback: Your own multiplier callback; by default one is built from the arguments above
-    :param skip_ent_coef: Entropy coefficient of the skip distribution
+    :param skip_ent_coef: Entropy coefficient of the skip distribution: a float (> 0 rewards the entropy of
+        ``pi_k``, < 0 penalises it, so that ``pi_k`` concentrates on one length per state) or a schedule of the
+        progress remaining (e.g. SB3's ``LinearSchedule(0.0, -0.03, 1.0)``: no penalty at the start of ``learn``,
+        -0.03 at its end), evaluated once per ``train()``
     :param cost_vf_coef: Coefficient of the cost-critic loss
     :param trainable: ``"all"`` trains every parameter; ``"heads"`` only the skip head, the action head
         (and ``log_std``), the reward and the cost value heads, freezing the features extractor and the MLP
@@ -259,7 +262,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         clip_range_vf: float | Schedule | None = None,
         normalize_advantage: bool = True,
         ent_coef: float = 0.0,
-        skip_ent_coef: float = 0.0,
+        skip_ent_coef: float | Schedule = 0.0,
         vf_coef: float = 0.5,
         cost_vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
@@ -764,6 +767,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         explained_var = explained_variance(self.rollout_buffer.values.flatten(), self.rollout_buffer.returns.flatten())
         self.logger.record("train/entropy_loss", np.mean(losses.entropy_losses))
         self.logger.record("train/skip_entropy_loss", np.mean(losses.skip_entropy_losses))
+        self.logger.record("train/skip_ent_coef", coefficients.skip_ent_coef)
         self.logger.record("train/policy_gradient_loss", np.mean(losses.policy_losses))
         self.logger.record("train/value_loss", np.mean(losses.value_losses))
         self.logger.record("train/approx_kl", np.mean(approx_kl_divs))
