@@ -96,6 +96,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # score, but by forcing one length on every state (CartPole at eps 0.8 fell to the fixed repeat's 0.73); the
     # penalty concentrates pi_k within each state and leaves the length to vary between states
     "skip_entropy_anneal": dict(skip_ent_coef=LinearSchedule(0.0, -0.03, 1.0)),
+    # the same to a third of the penalty: skip_entropy_anneal left Pendulum at eps 0.5 under the band on two of five
+    # seeds (0.145, 0.222, alpha 1.5-1.8 at the end), its concentrated pi_k slow to follow the multiplier
+    "skip_entropy_anneal_weak": dict(skip_ent_coef=LinearSchedule(0.0, -0.01, 1.0)),
 }
 
 
