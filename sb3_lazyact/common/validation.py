@@ -50,7 +50,7 @@ def check_positive_float(name: str, value: Any) -> float:
     :param value: Value given by the user
     :return: ``value`` as a float
     """
-    if not _is_real(value) or not math.isfinite(value) or not value > 0:
+    if not _is_finite_real(value) or not value > 0:
         raise ValueError(f"{name} must be a finite float > 0, got {value!r}")
     return float(value)
 
@@ -64,7 +64,7 @@ def check_non_negative_float(name: str, value: Any, meaning: str = "") -> float:
     :param meaning: What the parameter is, added to the message in parentheses
     :return: ``value`` as a float
     """
-    if not _is_real(value) or not math.isfinite(value) or not value >= 0:
+    if not _is_finite_real(value) or not value >= 0:
         note = f" ({meaning})" if meaning else ""
         raise ValueError(f"{name} must be a finite float >= 0{note}, got {value!r}")
     return float(value)
@@ -82,7 +82,7 @@ def check_skip_ent_coef(value: Any) -> float | Callable[[float], float]:
     """
     if callable(value):
         return value
-    if not _is_real(value) or not math.isfinite(value):
+    if not _is_finite_real(value):
         raise ValueError(
             f"skip_ent_coef must be a finite float (> 0 rewards the skip entropy, < 0 penalises it) or a schedule "
             f"(a callable of the progress remaining, e.g. stable_baselines3.common.utils.LinearSchedule), got {value!r}"
@@ -100,7 +100,7 @@ def skip_ent_coef_value(skip_ent_coef: float | Callable[[float], float], progres
     if not callable(skip_ent_coef):
         return float(skip_ent_coef)
     value = skip_ent_coef(progress_remaining)
-    if not _is_real(value) or not math.isfinite(value):
+    if not _is_finite_real(value):
         raise ValueError(
             f"the skip_ent_coef schedule {skip_ent_coef!r} returned {value!r} at progress remaining "
             f"{progress_remaining}: it must return a finite float"
@@ -150,6 +150,10 @@ def check_lazy_settings(cost_type: Any, cost_horizon: Any, trainable: Any, skip_
 
 def _is_real(value: Any) -> bool:
     return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
+
+
+def _is_finite_real(value: Any) -> bool:
+    return _is_real(value) and math.isfinite(value)
 
 
 def check_ppo_arguments(
