@@ -99,6 +99,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the same to a third of the penalty: skip_entropy_anneal left Pendulum at eps 0.5 under the band on two of five
     # seeds (0.145, 0.222, alpha 1.5-1.8 at the end), its concentrated pi_k slow to follow the multiplier
     "skip_entropy_anneal_weak": dict(skip_ent_coef=LinearSchedule(0.0, -0.01, 1.0)),
+    # from_ppo's default before it became skip_entropy_anneal_weak: no skip entropy term (the files named
+    # constraint_defaults_* ran on it)
+    "no_skip_entropy": dict(skip_ent_coef=0.0),
 }
 
 

@@ -111,3 +111,19 @@ def test_save_and_load_keep_the_schedule(tmp_path):
     assert repr(loaded_mappo.skip_ent_coef) == repr(mappo.skip_ent_coef)
     assert loaded_mappo.current_skip_ent_coef == mappo.current_skip_ent_coef
     assert mappo.logger.name_to_value["train/skip_ent_coef"] == mappo.current_skip_ent_coef
+
+
+def test_from_ppo_anneals_the_skip_entropy_penalty_unless_told_otherwise():
+    from stable_baselines3 import PPO
+
+    ppo = PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=32, seed=0)
+    model = LazyPPO.from_ppo(ppo, "CartPole-v1", max_skip=3, target_skip_ratio=0.5, seed=0)
+    assert repr(model.skip_ent_coef) == "LinearSchedule(start=0.0, end=-0.01, end_fraction=1.0)"
+    # no penalty at the start of learn, the full one at its end
+    assert model.skip_ent_coef(1.0) == 0.0
+    assert model.skip_ent_coef(0.0) == pytest.approx(-0.01)
+    model.learn(64)
+    assert model.logger.name_to_value["train/skip_ent_coef"] == model.current_skip_ent_coef < 0.0
+    assert LazyPPO.from_ppo(ppo, "CartPole-v1", max_skip=3, skip_ent_coef=0.0).skip_ent_coef == 0.0
+    # the constructor keeps no skip entropy term
+    assert LazyPPO("MlpPolicy", "CartPole-v1", **SMALL).skip_ent_coef == 0.0

@@ -37,7 +37,7 @@ from stable_baselines3.common.policies import (
 )
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import FloatSchedule, explained_variance, obs_as_tensor
+from stable_baselines3.common.utils import FloatSchedule, LinearSchedule, explained_variance, obs_as_tensor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecFrameStack, VecNormalize, unwrap_vec_wrapper
 
 from sb3_lazyact.common.buffers import LazyDictRolloutBuffer, LazyRolloutBuffer
@@ -107,6 +107,20 @@ PPO_INHERITED_ARGUMENTS = (
 # SB3 PPO's defaults, in primitive steps; LazyPPO's defaults are these converted to decisions at the target
 SB3_PPO_N_STEPS = 2048
 SB3_PPO_BATCH_SIZE = 64
+
+# from_ppo's skip entropy coefficient unless one is passed: no penalty at the start of fine-tuning, -0.01 at its end,
+# so the sampled pi_k concentrates on the length the deployed (deterministic) policy takes. Measured against 0.0 in
+# benchmarks/results/constraint_skip_entropy_anneal_weak_*.md and the frontier (README, "Concentrating pi_k")
+FROM_PPO_SKIP_ENT_COEF_START = 0.0
+FROM_PPO_SKIP_ENT_COEF_END = -0.01
+
+
+def from_ppo_skip_ent_coef() -> LinearSchedule:
+    """
+    :return: The skip entropy schedule :meth:`LazyPPO.from_ppo` uses unless ``skip_ent_coef`` is passed:
+        ``LinearSchedule(0.0, -0.01, 1.0)`` of the progress remaining
+    """
+    return LinearSchedule(FROM_PPO_SKIP_ENT_COEF_START, FROM_PPO_SKIP_ENT_COEF_END, 1.0)
 
 
 _PPO_TO_LAZY_POLICY: dict[type[BasePolicy], str] = {
@@ -968,6 +982,13 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         the PPO's ``n_steps`` primitive steps once the policy skips at the target, and ``batch_size`` is scaled
         by the same factor (at least 2), which keeps the PPO's number of mini-batches per epoch.
 
+        ``skip_ent_coef`` defaults to ``LinearSchedule(0.0, -0.01, 1.0)`` here (the constructor's default is 0.0): a
+        skip entropy penalty that grows from nothing to -0.01 over ``learn``, so that the sampled ``pi_k``, on which the
+        constraint is enforced, concentrates on the length the deterministic policy deploys. Measured against 0.0
+        (README, "Concentrating pi_k"), it lifted MinAtar Breakout at eps 0.5 from a normalised score of 0.66 to 0.97
+        over five seeds and kept the deployed skip ratio in its band on every measured cell of CartPole, Acrobot,
+        LunarLander and MinAtar; pass ``skip_ent_coef=0.0`` for the former behaviour.
+
         A PPO trained on a ``VecNormalize`` that normalises observations acts on normalised observations, so
         its observation statistics are carried over: the LazyAct env is wrapped in
         ``VecNormalize(norm_obs=True, norm_reward=False)`` with a copy of the PPO's ``obs_rms`` (or, if it is
@@ -1023,6 +1044,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
         inherited: dict[str, Any] = {name: getattr(ppo_model, name) for name in PPO_INHERITED_ARGUMENTS}
         inherited.update(kwargs)
+        inherited.setdefault("skip_ent_coef", from_ppo_skip_ent_coef())
         policy_kwargs = dict(ppo_model.policy_kwargs)
         policy_kwargs.update(inherited.pop("policy_kwargs", None) or {})
         if initial_no_skip_prob is not None:
