@@ -61,6 +61,8 @@ def run_seed(job: tuple[int, argparse.Namespace, dict[str, Any]]) -> list[dict[s
             primitive_steps=lazy.num_timesteps,
             gradient_steps=lazy._n_gradient_steps,
             finetune_seconds=seconds,
+            # the schedule or value the run used (from_ppo's default unless --set skip_ent_coef=...)
+            skip_ent_coef=repr(lazy.skip_ent_coef),
             # the LazyPPO issue's bar, defined at its two targets (None elsewhere, e.g. the unconstrained 0.0)
             meets_issue_criterion=(
                 bool(det["mean_reward"] >= 475 and det["skip_ratio"] >= ISSUE_MIN_SKIP_RATIO[target])
@@ -128,6 +130,7 @@ def main() -> None:
             f"{verdict}"
         )
     lines += ["", "Fine-tuning hyperparameters: `" + repr({**FINETUNE_KWARGS, **overrides}) + "`"]
+    lines += ["", "Skip entropy coefficient (`from_ppo`'s default unless set): `" + runs[0]["skip_ent_coef"] + "`"]
     paths = write_results(args.name, "\n".join(lines), dict(args=vars(args), runs=runs))
     if args.name == "cartpole_finetune":
         summary = (

@@ -55,6 +55,7 @@ from benchmarks.common import RESULTS_DIR, env_source, write_results
 from benchmarks.constraint_defaults import BUDGETS, EVAL_EPISODES, eval_env, normalised, run_cell
 from sb3_lazyact import evaluate_lazy_policy
 from sb3_lazyact.common.semi_mdp import converted_rollout
+from sb3_lazyact.ppo.lazy_ppo import from_ppo_skip_ent_coef
 from sb3_lazyact.quickstart import FINETUNE_KWARGS
 
 # Per task, the PPO settings of the fine-tuning where they are not the baseline's (``from_ppo`` inherits the rest);
@@ -488,7 +489,9 @@ def markdown(summary: dict[str, Any], cells: list[dict[str, Any]], scores: dict[
         "",
         f"From the shipped PPO baseline, {budget} primitive steps of fine-tuning each, with {ppo_settings}"
         "every skip and multiplier knob LazyPPO's default: LazyPPO (`from_ppo(ppo, env, max_skip=9, "
-        "target_skip_ratio=eps)`, deployed deterministically) and PPO with a fixed action repeat n (gamma^n per "
+        "target_skip_ratio=eps)`, whose skip entropy coefficient defaults to "
+        f"`{from_ppo_skip_ent_coef()!r}` since commit 304e34e, 0 before; deployed deterministically; the commit "
+        "of each cell is in the per-seed table) and PPO with a fixed action repeat n (gamma^n per "
         "decision; its n_steps and batch_size per decision, and, where run, with LazyPPO's rollout and mini-batch at "
         "the same skip ratio); TempoDQN from scratch on rl-zoo's DQN budget. Deterministic "
         f"evaluation on {EVAL_EPISODES} seeded episodes; normalised score (S - S_random) / (S_PPO - S_random), "
