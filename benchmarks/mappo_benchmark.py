@@ -17,7 +17,9 @@ Each model is evaluated on the raw env with per-agent action queues (``evaluate_
 50 stochastic). Training curves (training episode return, training skip ratio and alpha
 against primitive steps) are logged every ``--curve-every`` steps and plotted; the first seed's LazyMAPPO at the
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
-torch with one thread each.
+torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives
+the lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01;
+LazyMAPPO's is 0).
 
     python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --targets 0.2 0.4 --timesteps 400000 --jobs 3
     python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --targets 0.2 0.4 --timesteps 250000 --jobs 2
@@ -34,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from mpe2 import simple_spread_v3
+from stable_baselines3.common.utils import LinearSchedule
 
 from benchmarks.common import RESULTS_DIR, write_results
 from sb3_lazyact import LazyMAPPO
@@ -110,7 +113,9 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     Train and evaluate every model of one seed.
 
     :param job: ``seed``, ``agents``, ``targets``, ``timesteps``, ``curve_every``, ``overrides`` and optionally
-        ``scratch`` (default True: also train a LazyMAPPO from scratch per target, beside the fine-tuned one)
+        ``scratch`` (default True: also train a LazyMAPPO from scratch per target, beside the fine-tuned one) and
+        ``skip_entropy_anneal`` (default None: LazyMAPPO's ``skip_ent_coef``; a float c: the lazy rows get
+        ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01)
     :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
     """
     th.set_num_threads(1)
@@ -118,6 +123,9 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     env_fn = SpreadFactory(job["agents"])
     kwargs = {**TRAIN_KWARGS, **job["overrides"]}
     rows, curves = [], {}
+    lazy_kwargs = dict(LAZY_KWARGS)
+    if job.get("skip_entropy_anneal") is not None:
+        lazy_kwargs["skip_ent_coef"] = LinearSchedule(0.0, job["skip_entropy_anneal"], 1.0)
 
     def finish(name: str, target: float, model: LazyMAPPO, curve: list[dict[str, float]], seconds: float) -> None:
         row = dict(
@@ -141,7 +149,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         if job.get("scratch", True):
             start = time.perf_counter()
             scratch_kwargs = {**kwargs, "n_steps": decisions_per_rollout(kwargs["n_steps"], target)}
-            scratch = LazyMAPPO("MlpPolicy", env_fn, target_skip_ratio=target, seed=seed, **scratch_kwargs, **LAZY_KWARGS)
+            scratch = LazyMAPPO("MlpPolicy", env_fn, target_skip_ratio=target, seed=seed, **scratch_kwargs, **lazy_kwargs)
             finish(
                 "LazyMAPPO scratch",
                 target,
@@ -153,8 +161,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         tuned = LazyMAPPO.from_mappo(
             str(snapshot),
             env_fn,
-            max_skip=LAZY_KWARGS["max_skip"],
             target_skip_ratio=target,
+            **lazy_kwargs,
         )
         curve = train_with_curve(tuned, timesteps - timesteps // 2, curve_every, offset=timesteps // 2)
         finish("LazyMAPPO fine-tuned", target, tuned, curve, time.perf_counter() - start)
@@ -203,6 +211,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--jobs", type=int, default=1, help="seeds trained in parallel processes")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override hyperparameters (Python literals)")
     parser.add_argument("--name", default=None, help="base name of the result files (default mappo_spread<N>)")
+    parser.add_argument(
+        "--no-scratch", action="store_true", help="train no LazyMAPPO from scratch (the MAPPO and the fine-tuned rows)"
+    )
+    parser.add_argument(
+        "--skip-entropy-anneal",
+        type=float,
+        default=None,
+        metavar="C",
+        help="the lazy rows' skip_ent_coef: LinearSchedule(0.0, C, 1.0) (default: LazyMAPPO's, 0)",
+    )
     return parser
 
 
@@ -218,6 +236,8 @@ def main() -> None:
             timesteps=args.timesteps,
             curve_every=args.curve_every,
             overrides=overrides,
+            scratch=not args.no_scratch,
+            skip_entropy_anneal=args.skip_entropy_anneal,
         )
         for seed in args.seeds
     ]
@@ -251,6 +271,7 @@ def main() -> None:
         "grid": grid,
         "train_kwargs": {**TRAIN_KWARGS, **overrides},
         "lazy_kwargs": LAZY_KWARGS,
+        "skip_entropy_anneal": args.skip_entropy_anneal,
     }
     md_path, _ = write_results(name, markdown, raw)
     print(f"wrote {md_path}")
