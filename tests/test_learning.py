@@ -46,7 +46,8 @@ def test_recipe_fine_tunes_the_converted_ppo_to_a_lazy_policy(pretrained):
 def test_recipe_holds_the_target_and_the_score(pretrained, target, min_skip_ratio, min_return):
     # benchmarks/cartpole_finetune.py's fine-tuning and evaluation of seed 0, from the shipped PPO. At 0.5 this is the
     # LazyPPO issue's bar (475). At 0.8 the PPO-only recipe meets that bar on 3 of 10 seeds of the benchmark (README):
-    # this run scores 459.1 on these 20 episodes, and the test guards that, not the bar it misses
+    # this run scores 469.8 at 0.812 on these 20 episodes (459.1 with skip_ent_coef=0, before from_ppo's annealed
+    # penalty), and the test guards that, not the bar it misses
     model = finetune_lazy(pretrained, target_skip_ratio=target, total_timesteps=100_000, seed=0)
     result = evaluate_lazy_policy(model, eval_env(seed=0), n_eval_episodes=20, count_flops=False)
     assert result["skip_ratio"] >= min_skip_ratio, "the deployed policy meets the target (eps - 0.03)"
