@@ -124,6 +124,10 @@ def test_from_ppo_anneals_the_skip_entropy_penalty_unless_told_otherwise():
     assert model.skip_ent_coef(0.0) == pytest.approx(-0.01)
     model.learn(64)
     assert model.logger.name_to_value["train/skip_ent_coef"] == model.current_skip_ent_coef < 0.0
-    assert LazyPPO.from_ppo(ppo, "CartPole-v1", max_skip=3, skip_ent_coef=0.0).skip_ent_coef == 0.0
+    assert LazyPPO.from_ppo(ppo, "CartPole-v1", max_skip=3, target_skip_ratio=0.5, skip_ent_coef=0.0).skip_ent_coef == 0.0
+    # at target 0 there is no constraint to concentrate pi_k for: no penalty unless asked
+    assert LazyPPO.from_ppo(ppo, "CartPole-v1", max_skip=3, target_skip_ratio=0.0).skip_ent_coef == 0.0
+    penalised = LazyPPO.from_ppo(ppo, "CartPole-v1", max_skip=3, skip_ent_coef=-0.02)
+    assert penalised.target_skip_ratio == 0.0 and penalised.skip_ent_coef == -0.02
     # the constructor keeps no skip entropy term
     assert LazyPPO("MlpPolicy", "CartPole-v1", **SMALL).skip_ent_coef == 0.0

@@ -110,16 +110,22 @@ SB3_PPO_BATCH_SIZE = 64
 
 # from_ppo's skip entropy coefficient unless one is passed: no penalty at the start of fine-tuning, -0.01 at its end,
 # so the sampled pi_k concentrates on the length the deployed (deterministic) policy takes. Measured against 0.0 in
-# benchmarks/results/constraint_skip_entropy_anneal_weak_*.md and the frontier (README, "Concentrating pi_k")
+# benchmarks/results/constraint_skip_entropy_anneal_weak_*.md and the frontier (README, "Concentrating pi_k"). At
+# target 0 it is 0.0: there is no constraint to align the deployed policy with, the skip head starts concentrated
+# (P(k = 0) = 0.99), and in benchmarks/results/cartpole_finetune.md the penalty cost 2 of 10 seeds their score there
 FROM_PPO_SKIP_ENT_COEF_START = 0.0
 FROM_PPO_SKIP_ENT_COEF_END = -0.01
 
 
-def from_ppo_skip_ent_coef() -> LinearSchedule:
+def from_ppo_skip_ent_coef(target_skip_ratio: float) -> float | LinearSchedule:
     """
-    :return: The skip entropy schedule :meth:`LazyPPO.from_ppo` uses unless ``skip_ent_coef`` is passed:
-        ``LinearSchedule(0.0, -0.01, 1.0)`` of the progress remaining
+    :param target_skip_ratio: eps of the conversion (checked by the caller)
+    :return: The skip entropy coefficient :meth:`LazyPPO.from_ppo` uses unless ``skip_ent_coef`` is passed:
+        ``LinearSchedule(0.0, -0.01, 1.0)`` of the progress remaining where ``target_skip_ratio > 0``, and 0.0 at
+        target 0 (no constraint, nothing to concentrate ``pi_k`` for)
     """
+    if target_skip_ratio == 0.0:
+        return 0.0
     return LinearSchedule(FROM_PPO_SKIP_ENT_COEF_START, FROM_PPO_SKIP_ENT_COEF_END, 1.0)
 
 
@@ -982,12 +988,14 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         the PPO's ``n_steps`` primitive steps once the policy skips at the target, and ``batch_size`` is scaled
         by the same factor (at least 2), which keeps the PPO's number of mini-batches per epoch.
 
-        ``skip_ent_coef`` defaults to ``LinearSchedule(0.0, -0.01, 1.0)`` here (the constructor's default is 0.0): a
-        skip entropy penalty that grows from nothing to -0.01 over ``learn``, so that the sampled ``pi_k``, on which the
-        constraint is enforced, concentrates on the length the deterministic policy deploys. Measured against 0.0
-        (README, "Concentrating pi_k"), it lifted MinAtar Breakout at eps 0.5 from a normalised score of 0.66 to 0.97
-        over five seeds and kept the deployed skip ratio in its band on every measured cell of CartPole, Acrobot,
-        LunarLander and MinAtar; pass ``skip_ent_coef=0.0`` for the former behaviour.
+        ``skip_ent_coef`` defaults to ``LinearSchedule(0.0, -0.01, 1.0)`` here where ``target_skip_ratio > 0`` (the
+        constructor's default is 0.0): a skip entropy penalty that grows from nothing to -0.01 over ``learn``, so that
+        the sampled ``pi_k``, on which the constraint is enforced, concentrates on the length the deterministic policy
+        deploys. Measured against 0.0 (README, "Concentrating pi_k"), it lifted MinAtar Breakout at eps 0.5 from a
+        normalised score of 0.66 to 0.97 over five seeds and kept the deployed skip ratio in its band on every measured
+        cell of CartPole, Acrobot, LunarLander and MinAtar; pass ``skip_ent_coef=0.0`` for the former behaviour. At
+        target 0 it defaults to 0.0 (:func:`from_ppo_skip_ent_coef`): there is no constraint to align the deployed
+        policy with, and unconstrained CartPole fine-tuning lost its score on 2 of 10 seeds with the penalty.
 
         A PPO trained on a ``VecNormalize`` that normalises observations acts on normalised observations, so
         its observation statistics are carried over: the LazyAct env is wrapped in
@@ -1044,7 +1052,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
         inherited: dict[str, Any] = {name: getattr(ppo_model, name) for name in PPO_INHERITED_ARGUMENTS}
         inherited.update(kwargs)
-        inherited.setdefault("skip_ent_coef", from_ppo_skip_ent_coef())
+        inherited.setdefault("skip_ent_coef", from_ppo_skip_ent_coef(target_skip_ratio))
         policy_kwargs = dict(ppo_model.policy_kwargs)
         policy_kwargs.update(inherited.pop("policy_kwargs", None) or {})
         if initial_no_skip_prob is not None:
