@@ -130,7 +130,12 @@ def main() -> None:
             f"{verdict}"
         )
     lines += ["", "Fine-tuning hyperparameters: `" + repr({**FINETUNE_KWARGS, **overrides}) + "`"]
-    lines += ["", "Skip entropy coefficient (`from_ppo`'s default unless set): `" + runs[0]["skip_ent_coef"] + "`"]
+    coefficients = {run["target"]: run["skip_ent_coef"] for run in runs}
+    lines += [
+        "",
+        "Skip entropy coefficient per target (`from_ppo`'s default unless set): "
+        + "; ".join(f"{target}: `{coefficient}`" for target, coefficient in coefficients.items()),
+    ]
     paths = write_results(args.name, "\n".join(lines), dict(args=vars(args), runs=runs))
     if args.name == "cartpole_finetune":
         summary = (
