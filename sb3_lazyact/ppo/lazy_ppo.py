@@ -112,7 +112,8 @@ SB3_PPO_BATCH_SIZE = 64
 # so the sampled pi_k concentrates on the length the deployed (deterministic) policy takes. Measured against 0.0 in
 # benchmarks/results/constraint_skip_entropy_anneal_weak_*.md and the frontier (README, "Concentrating pi_k"). At
 # target 0 it is 0.0: there is no constraint to align the deployed policy with, the skip head starts concentrated
-# (P(k = 0) = 0.99), and in benchmarks/results/cartpole_finetune.md the penalty cost 2 of 10 seeds their score there
+# (P(k = 0) = 0.99), and the penalty cost 2 of 10 seeds their score there (benchmarks/results/cartpole_finetune.md
+# at commit d7b0cac; the committed table is the re-run without it)
 FROM_PPO_SKIP_ENT_COEF_START = 0.0
 FROM_PPO_SKIP_ENT_COEF_END = -0.01
 
