@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_lazyact.common.evaluation import evaluate_lazy_policy
 from sb3_lazyact.ppo import LazyPPO
@@ -124,28 +125,67 @@ def lazy_hyperparams(hyperparams: dict[str, Any], config_name: str = "the config
 def sample_lazy_ppo_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
     Optuna sampler for LazyPPO. ``target_skip_ratio`` (the user's constraint) and ``gamma`` (tied to the
-    environment's LazyActWrapper) are not sampled: they stay as in the config.
+    environment's LazyActWrapper) are not sampled: they stay as in the config. The skip entropy is either none
+    (``skip_ent_coef=0.0``, the constructor's default) or an annealed penalty
+    ``LinearSchedule(0.0, -skip_entropy_penalty, 1.0)`` with ``skip_entropy_penalty`` in ``[1e-3, 0.1]`` (log),
+    the form of :meth:`LazyPPO.from_ppo <sb3_lazyact.LazyPPO.from_ppo>`'s default (penalty 0.01). A bonus (> 0)
+    is not in the space: it keeps ``pi_k`` spread, so the sampled policy the constraint binds and the deployed
+    one drift apart. The trial's parameters map to LazyPPO's arguments by :func:`convert_lazy_ppo_params`.
 
     :param trial: Optuna trial
     :param n_actions: Unused (rl-zoo's sampler signature)
-    :param n_envs: Unused
+    :param n_envs: Env copies: ``batch_size`` is at most ``n_steps * n_envs``
     :param additional_args: Unused
     :return: Hyperparameters for LazyPPO
     """
-    batch_size = 2 ** trial.suggest_int("batch_size_pow", 5, 9)
-    n_steps = 2 ** trial.suggest_int("n_steps_pow", 5, 10)
-    params = {
-        "n_steps": n_steps,
-        "batch_size": min(batch_size, n_steps * n_envs),
+    sampled: dict[str, Any] = {
+        "batch_size_pow": trial.suggest_int("batch_size_pow", 5, 9),
+        "n_steps_pow": trial.suggest_int("n_steps_pow", 5, 10),
         "learning_rate": trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True),
         "n_epochs": trial.suggest_categorical("n_epochs", [5, 10, 20]),
-        "gae_lambda": 1.0 - trial.suggest_float("one_minus_gae_lambda", 0.001, 0.2, log=True),
+        "one_minus_gae_lambda": trial.suggest_float("one_minus_gae_lambda", 0.001, 0.2, log=True),
         "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
         "ent_coef": trial.suggest_float("ent_coef", 1e-8, 0.05, log=True),
-        "skip_ent_coef": trial.suggest_float("skip_ent_coef", 1e-8, 0.05, log=True),
         "alpha_lr": trial.suggest_float("alpha_lr", 0.01, 2.0, log=True),
         "alpha_update_interval": trial.suggest_categorical("alpha_update_interval", [25, 50, 100, 200]),
+        "skip_entropy": trial.suggest_categorical("skip_entropy", ["none", "annealed_penalty"]),
     }
+    if sampled["skip_entropy"] == "annealed_penalty":
+        sampled["skip_entropy_penalty"] = trial.suggest_float("skip_entropy_penalty", 1e-3, 0.1, log=True)
+    params = convert_lazy_ppo_params(sampled)
+    params["batch_size"] = min(params["batch_size"], params["n_steps"] * n_envs)
+    return params
+
+
+def convert_lazy_ppo_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
+    """
+    The LazyPPO arguments of an Optuna trial's parameters (those :func:`sample_lazy_ppo_params` suggests), as
+    rl-zoo's converters map a trial to its algorithm's arguments (``load_trial``, used by ``--trial-id``):
+    ``batch_size_pow`` and ``n_steps_pow`` to powers of two, ``one_minus_gae_lambda`` to ``gae_lambda``, and
+    ``skip_entropy`` (with ``skip_entropy_penalty``) to ``skip_ent_coef``. Other keys are kept.
+
+    :param sampled_params: The trial's parameters
+    :return: Keyword arguments of LazyPPO
+    :raises ValueError: an unknown ``skip_entropy`` choice, or ``"annealed_penalty"`` without its penalty
+    """
+    params = dict(sampled_params)
+    for name in ("batch_size", "n_steps"):
+        if f"{name}_pow" in params:
+            params[name] = 2 ** params.pop(f"{name}_pow")
+    if "one_minus_gae_lambda" in params:
+        params["gae_lambda"] = 1.0 - params.pop("one_minus_gae_lambda")
+    if "skip_entropy" in params:
+        choice = params.pop("skip_entropy")
+        penalty = params.pop("skip_entropy_penalty", None)
+        if choice == "none":
+            params["skip_ent_coef"] = 0.0
+        elif choice == "annealed_penalty" and penalty is not None:
+            params["skip_ent_coef"] = LinearSchedule(0.0, -float(penalty), 1.0)
+        else:
+            raise ValueError(
+                f"skip_entropy must be 'none' or 'annealed_penalty' (with skip_entropy_penalty), got {choice!r} "
+                f"with skip_entropy_penalty={penalty!r}"
+            )
     return params
 
 
@@ -278,7 +318,7 @@ def register() -> None:
 
     rl_zoo3.utils.ALGOS["lazy_ppo"] = ZooLazyPPO
     rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER["lazy_ppo"] = sample_lazy_ppo_params
-    rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER["lazy_ppo"] = dict
+    rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER["lazy_ppo"] = convert_lazy_ppo_params
     try:
         from minatar.gym import register_envs
 

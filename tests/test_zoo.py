@@ -1,3 +1,4 @@
+import inspect
 import pickle
 import subprocess
 import sys
@@ -8,7 +9,14 @@ import pytest
 pytest.importorskip("rl_zoo3")
 
 from sb3_lazyact import LazyPPO
-from sb3_lazyact.zoo import CONSTRAINT_PENALTY, SKIP_RATIO_TOLERANCE, constrained_objective, lazy_hyperparams
+from sb3_lazyact.zoo import (
+    CONSTRAINT_PENALTY,
+    SKIP_RATIO_TOLERANCE,
+    constrained_objective,
+    convert_lazy_ppo_params,
+    lazy_hyperparams,
+    sample_lazy_ppo_params,
+)
 
 TINY = ["-n", "1500", "--seed", "0", "--num-threads", "1", "--eval-freq", "-1", "-params", "n_envs:2", "n_steps:32"]
 
@@ -80,6 +88,36 @@ def test_two_trial_optimisation_scores_trials_by_the_constrained_objective(tmp_p
         assert trial.value < -CONSTRAINT_PENALTY
         # one report (--n-evaluations 1, though the rollout runs past the budget), by the same rule, to the pruner
         assert trial.intermediate_values == {1: trial.value}
+
+
+def test_the_sampler_searches_the_annealed_skip_entropy_penalty_and_its_trials_convert_back():
+    optuna = pytest.importorskip("optuna")
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    coefficients = []
+    for _ in range(40):
+        trial = study.ask()
+        params = sample_lazy_ppo_params(trial, n_actions=2, n_envs=1, additional_args={})
+        # every sampled key is a LazyPPO argument, and the trial's own parameters convert to the same ones
+        assert set(params) <= set(inspect.signature(LazyPPO.__init__).parameters)
+        converted = convert_lazy_ppo_params(trial.params)
+        assert set(converted) == set(params)
+        assert params["batch_size"] <= params["n_steps"] and 0.8 <= params["gae_lambda"] < 1.0
+        coefficient = params["skip_ent_coef"]
+        if trial.params["skip_entropy"] == "none":
+            assert coefficient == 0.0 and converted["skip_ent_coef"] == 0.0
+        else:
+            # from_ppo's form: no penalty at the start of learn (progress remaining 1), -penalty at its end
+            penalty = trial.params["skip_entropy_penalty"]
+            assert 1e-3 <= penalty <= 0.1
+            assert coefficient(1.0) == 0.0 and coefficient(0.0) == pytest.approx(-penalty)
+            assert converted["skip_ent_coef"](0.0) == pytest.approx(-penalty)
+        coefficients.append(coefficient)
+        study.tell(trial, 0.0)
+    assert any(c == 0.0 for c in coefficients if not callable(c)) and any(callable(c) for c in coefficients)
+    with pytest.raises(ValueError, match=r"skip_entropy must be 'none' or 'annealed_penalty'.*'bonus'"):
+        convert_lazy_ppo_params({"skip_entropy": "bonus"})
+    with pytest.raises(ValueError, match="skip_entropy_penalty=None"):
+        convert_lazy_ppo_params({"skip_entropy": "annealed_penalty"})
 
 
 def test_lazy_mappo_refuses_optimize(tmp_path):
