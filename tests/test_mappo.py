@@ -521,6 +521,11 @@ def test_from_mappo_starts_acting_as_the_pretrained_mappo_and_fine_tunes(tmp_pat
     # the MAPPO's 12 steps in decisions at eps 0.4: round(12 * 0.6); the mini-batch counts decisions in both
     assert (lazy.n_steps, lazy.batch_size) == (7, 8)
     assert LazyMAPPO.from_mappo(mappo, env_fn, target_skip_ratio=0.4, n_steps=12).n_steps == 12
+    # 1 - eps as many mini-batches per rollout: the epochs scale by 1 / (1 - eps) (the MAPPO's gradient steps per
+    # primitive step), unless given
+    assert (mappo.n_epochs, lazy.n_epochs) == (1, 2)  # round(1 / 0.6)
+    assert LazyMAPPO.from_mappo(mappo, env_fn, target_skip_ratio=0.4, n_epochs=1).n_epochs == 1
+    assert LazyMAPPO.from_mappo(mappo, env_fn, target_skip_ratio=0.0).n_epochs == 1
     # by default the skip head starts as LazyPPO.from_ppo's: the maximum-entropy pi_k at the target (the MAPPO's own
     # P(k = 0) = 0.99 of target 0 does not carry over)
     default = LazyMAPPO.from_mappo(mappo, env_fn, max_skip=2, target_skip_ratio=0.4)

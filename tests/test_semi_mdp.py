@@ -12,6 +12,7 @@ from sb3_lazyact.common.semi_mdp import (
     decision_cost,
     decisions_at_target,
     decisions_per_rollout,
+    epochs_at_target,
     rollout_batch_size,
 )
 from sb3_lazyact.common.training import (
@@ -68,6 +69,13 @@ class TinyLazyPolicy(nn.Module):
         self.value_net = nn.Linear(4, 1)
         self.cost_value_net = nn.Linear(4, 1)
         self.log_std = nn.Parameter(th.zeros(2)) if continuous else None
+
+
+def test_epochs_at_target_by_hand():
+    assert epochs_at_target(5, 0.0) == 5
+    assert epochs_at_target(5, 0.4) == 8  # round(8.33): 2 mini-batches of 800 of 8 x 60 x 3 decisions, 16 steps
+    assert epochs_at_target(5, 0.2) == 6 and epochs_at_target(10, 0.5) == 20
+    assert epochs_at_target(1, 0.1) == 1  # at least one epoch
 
 
 def test_decisions_per_rollout_by_hand():

@@ -71,6 +71,21 @@ def decisions_per_rollout(primitive_steps: int, target_skip_ratio: float) -> int
     return max(1, round(primitive_steps * (1.0 - target_skip_ratio)))
 
 
+def epochs_at_target(n_epochs: int, target_skip_ratio: float) -> int:
+    """
+    Convert the epochs per rollout of a policy that decides at every primitive step (a MAPPO's) to those of a lazy
+    algorithm that keeps its mini-batch size: a rollout of the same primitive span holds ``1 - eps`` as many
+    decisions at the target, so ``1 - eps`` as many mini-batches per epoch, and ``max(1, round(n_epochs / (1 - eps)))``
+    epochs keep the number of gradient steps per primitive step (DESIGN lesson 4: at an equal primitive budget,
+    fewer updates was most of the lazy agent's score gap).
+
+    :param n_epochs: Epochs per rollout of the policy that skips nothing
+    :param target_skip_ratio: eps
+    :return: ``n_epochs`` of the lazy algorithm
+    """
+    return max(1, round(n_epochs / (1.0 - target_skip_ratio)))
+
+
 def decisions_at_target(primitive_steps: int, batch_size: int, target_skip_ratio: float) -> tuple[int, int]:
     """
     LazyPPO's conversion of a PPO's rollout length and mini-batch size (primitive steps) to decisions: ``n_steps``

@@ -31,7 +31,7 @@ from sb3_lazyact.common.lagrangian import (
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
 from sb3_lazyact.common.policies import default_skip_initialisation
-from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_per_rollout
+from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_per_rollout, epochs_at_target
 from sb3_lazyact.common.training import (
     LazyAlgorithmMixin,
     legacy_settings,
@@ -549,8 +549,12 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         model's decisions, so it is converted at the target as :meth:`LazyPPO.from_ppo <sb3_lazyact.LazyPPO.from_ppo>`
         converts a PPO's: ``n_steps = max(1, round(mappo.n_steps * (1 - eps)))`` (see
         :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`). ``batch_size`` counts decisions in both and is
-        kept (LazyPPO scales a PPO's by ``1 - eps``; on simple_spread a mini-batch of 480 instead of 800 decisions
-        left the return below the learning test's bar at the same budget, one seed).
+        kept, so a rollout holds ``1 - eps`` as many mini-batches, and ``n_epochs`` is scaled by ``1 / (1 - eps)``
+        to keep the MAPPO's gradient steps per primitive step: ``max(1, round(mappo.n_epochs / (1 - eps)))`` (see
+        :func:`sb3_lazyact.common.semi_mdp.epochs_at_target`; 8 for the MAPPO's 5 at eps 0.4). LazyPPO keeps the
+        count the other way, scaling a PPO's mini-batch by ``1 - eps``; on simple_spread at eps 0.4 (N=3, fine-tuned
+        200k from the MAPPO at 200k, seeds 0 and 1, 300 deterministic episodes) the kept 800 and 5 epochs returned
+        -55.4 / -55.5, a mini-batch of 480 -59.2 / -58.7, and 8 epochs of 800 -55.2 / -52.8.
 
         :param mappo_model: The pre-trained model (``max_skip=0``) or its path
         :param env_fn: Returns a new ParallelEnv (the kind the MAPPO was trained on)
@@ -574,9 +578,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         arguments = {name: getattr(mappo_model, name) for name in INHERITED_ARGUMENTS}
         # The MAPPO makes one decision per agent-step, so its n_steps counts primitive steps: at the target a decision
         # spans 1 / (1 - eps) of them (as from_ppo converts a PPO's)
-        arguments["n_steps"] = decisions_per_rollout(
-            mappo_model.n_steps, check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
-        )
+        target_skip_ratio = check_target_skip_ratio(target_skip_ratio, check_max_skip(max_skip))
+        arguments["n_steps"] = decisions_per_rollout(mappo_model.n_steps, target_skip_ratio)
+        # ... and a rollout of 1 - eps as many decisions holds 1 - eps as many mini-batches of the kept batch_size, so
+        # the epochs scale by 1 / (1 - eps) to keep the MAPPO's gradient steps per primitive step
+        arguments["n_epochs"] = epochs_at_target(mappo_model.n_epochs, target_skip_ratio)
         # the MAPPO's own skip initialisation (that of k = 0 only) does not carry over
         policy_kwargs = {
             name: value
