@@ -10,7 +10,9 @@ same budget of primitive steps B (``--timesteps``):
 ``n_steps`` (100) is the MAPPO's rollout in primitive steps per agent; the lazy rows get it converted to decisions
 at their target (``round(100 * (1 - eps))`` decisions per agent, ``decisions_per_rollout``), so every rollout spans
 about 100 primitive steps once the policy skips at the target; ``--set n_steps=...`` gives it in the same primitive
-unit. ``batch_size`` (800) counts decisions in every row.
+unit. ``batch_size`` (800) counts decisions in every row. The fine-tuned rows take ``from_mappo``'s ``n_epochs``, the
+MAPPO's 5 scaled by ``1 / (1 - eps)`` (``epochs_at_target``: 8 at eps 0.4), which keeps its gradient steps per
+primitive step; the rows from scratch are given the MAPPO's 5.
 
 Each model is evaluated on the raw env with per-agent action queues (``evaluate_lazy_mappo``, which
 ``evaluate_lazy_policy`` calls for LazyMAPPO models; 100 deterministic episodes on seeded resets,
