@@ -12,7 +12,7 @@ at their target (``round(100 * (1 - eps))`` decisions per agent, ``decisions_per
 about 100 primitive steps once the policy skips at the target; ``--set n_steps=...`` gives it in the same primitive
 unit. ``batch_size`` (800) counts decisions in every row. The fine-tuned rows take ``from_mappo``'s ``n_epochs``, the
 MAPPO's 5 scaled by ``1 / (1 - eps)`` (``epochs_at_target``: 8 at eps 0.4), which keeps its gradient steps per
-primitive step; the rows from scratch are given the MAPPO's 5.
+primitive step; the rows from scratch get the MAPPO's ``n_epochs`` converted the same way, as they get its ``n_steps``.
 
 Each model is evaluated on the raw env with per-agent action queues (``evaluate_lazy_mappo``, which
 ``evaluate_lazy_policy`` calls for LazyMAPPO models; 100 deterministic episodes on seeded resets,
@@ -21,7 +21,9 @@ against primitive steps) are logged every ``--curve-every`` steps and plotted; t
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
 torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives
 the lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01;
-LazyMAPPO's is 0).
+LazyMAPPO's is 0). ``--scratch-only --mappo-rows RESULT.json`` trains the rows from scratch alone and takes the MAPPO rows
+and curves of the same seeds from an earlier result of the same agents and budget (the MAPPO is deterministic: its
+rows reproduce to the last digit from run to run).
 
     python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --targets 0.2 0.4 --timesteps 400000 --jobs 3
     python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --targets 0.2 0.4 --timesteps 250000 --jobs 2
@@ -29,7 +31,9 @@ LazyMAPPO's is 0).
 
 import argparse
 import ast
+import json
 import multiprocessing
+import shlex
 import tempfile
 import time
 from pathlib import Path
@@ -42,7 +46,7 @@ from stable_baselines3.common.utils import LinearSchedule
 
 from benchmarks.common import RESULTS_DIR, write_results
 from sb3_lazyact import LazyMAPPO
-from sb3_lazyact.common.semi_mdp import decisions_per_rollout
+from sb3_lazyact.common.semi_mdp import decisions_per_rollout, epochs_at_target
 from sb3_lazyact.mappo import evaluate_lazy_mappo, plot_decision_grid
 
 # The MAPPO's settings; n_steps is its rollout in primitive steps per agent (one decision each), converted to
@@ -137,20 +141,27 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         curves[f"{name} {target}"] = curve
         print(f"seed {seed} {name} target {target}: {row}", flush=True)
 
-    start = time.perf_counter()
-    mappo = LazyMAPPO("MlpPolicy", env_fn, max_skip=0, seed=seed, **kwargs)
-    mappo_curve = train_with_curve(mappo, timesteps // 2, curve_every)
-    # the MAPPO at B/2, the start of the fine-tuned rows (a private temporary folder per job)
-    snapshot_dir = tempfile.TemporaryDirectory()
-    snapshot = Path(snapshot_dir.name) / "mappo.pt"
-    mappo.save(str(snapshot))
-    mappo_curve += train_with_curve(mappo, timesteps - timesteps // 2, curve_every)
-    finish("MAPPO", 0.0, mappo, mappo_curve, time.perf_counter() - start)
+    fine_tune = not job.get("scratch_only", False)
+    if fine_tune:
+        start = time.perf_counter()
+        mappo = LazyMAPPO("MlpPolicy", env_fn, max_skip=0, seed=seed, **kwargs)
+        mappo_curve = train_with_curve(mappo, timesteps // 2, curve_every)
+        # the MAPPO at B/2, the start of the fine-tuned rows (a private temporary folder per job)
+        snapshot_dir = tempfile.TemporaryDirectory()
+        snapshot = Path(snapshot_dir.name) / "mappo.pt"
+        mappo.save(str(snapshot))
+        mappo_curve += train_with_curve(mappo, timesteps - timesteps // 2, curve_every)
+        finish("MAPPO", 0.0, mappo, mappo_curve, time.perf_counter() - start)
     grid = None
     for target in job["targets"]:
         if job.get("scratch", True):
             start = time.perf_counter()
-            scratch_kwargs = {**kwargs, "n_steps": decisions_per_rollout(kwargs["n_steps"], target)}
+            # the MAPPO's rollout and epochs converted at the target, as from_mappo converts them
+            scratch_kwargs = {
+                **kwargs,
+                "n_steps": decisions_per_rollout(kwargs["n_steps"], target),
+                "n_epochs": epochs_at_target(kwargs["n_epochs"], target),
+            }
             scratch = LazyMAPPO("MlpPolicy", env_fn, target_skip_ratio=target, seed=seed, **scratch_kwargs, **lazy_kwargs)
             finish(
                 "LazyMAPPO scratch",
@@ -159,6 +170,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
                 train_with_curve(scratch, timesteps, curve_every),
                 time.perf_counter() - start,
             )
+        if not fine_tune:
+            continue
         start = time.perf_counter()
         tuned = LazyMAPPO.from_mappo(
             str(snapshot),
@@ -171,7 +184,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         if target == max(job["targets"]):
             result = evaluate_lazy_mappo(tuned, env_fn, n_eval_episodes=1, seed=1000 + seed, return_decision_grids=True)
             grid = result["decision_grids"][0]
-    snapshot_dir.cleanup()
+    if fine_tune:
+        snapshot_dir.cleanup()
     return dict(rows=rows, curves=curves, grid=None if grid is None else grid.tolist())
 
 
@@ -223,11 +237,53 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="C",
         help="the lazy rows' skip_ent_coef: LinearSchedule(0.0, C, 1.0) (default: LazyMAPPO's, 0)",
     )
+    parser.add_argument(
+        "--scratch-only",
+        action="store_true",
+        help="train the rows from scratch alone, the MAPPO rows taken from --mappo-rows",
+    )
+    parser.add_argument(
+        "--mappo-rows",
+        type=Path,
+        default=None,
+        metavar="RESULT.json",
+        help="with --scratch-only: an earlier result of this benchmark (same --agents, --timesteps and --set) that "
+        "holds the MAPPO rows and curves of every seed",
+    )
     return parser
+
+
+def earlier_mappo_rows(path: Path, args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[list[dict[str, float]]]]:
+    """
+    The MAPPO rows and curves of ``args.seeds`` from an earlier result of this benchmark.
+
+    :param path: The earlier result's JSON
+    :param args: This run's command line
+    :return: The MAPPO rows and their curves, in the order of ``args.seeds``
+    :raises ValueError: the earlier run has other agents, budget or overrides, or lacks a seed
+    """
+    raw = json.loads(path.read_text())
+    words = shlex.split(raw["command"])
+    earlier = build_parser().parse_args(words[words.index("benchmarks.mappo_benchmark") + 1 :])
+    for key in ("agents", "timesteps", "curve_every", "set"):
+        if getattr(earlier, key) != getattr(args, key):
+            flag = "--" + key.replace("_", "-")
+            raise ValueError(f"--mappo-rows {path}: its {flag} is {getattr(earlier, key)!r}, here {getattr(args, key)!r}")
+    mappo_rows = {row["seed"]: row for row in raw["rows"] if row["model"] == "MAPPO"}
+    missing = [seed for seed in args.seeds if seed not in mappo_rows]
+    if missing:
+        raise ValueError(f"--mappo-rows {path} has no MAPPO row for seeds {missing} (it ran seeds {earlier.seeds})")
+    curves = dict(zip(earlier.seeds, raw["curves"]["MAPPO 0.0"], strict=True))
+    return [mappo_rows[seed] for seed in args.seeds], [curves[seed] for seed in args.seeds]
 
 
 def main() -> None:
     args = build_parser().parse_args()
+    if args.scratch_only != (args.mappo_rows is not None):
+        raise SystemExit("--scratch-only and --mappo-rows go together (the MAPPO rows come from the earlier result)")
+    if args.scratch_only and args.no_scratch:
+        raise SystemExit("--scratch-only and --no-scratch leave nothing to train")
+    mappo_rows, mappo_curves = earlier_mappo_rows(args.mappo_rows, args) if args.scratch_only else ([], [])
     overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
     name = args.name or f"mappo_spread{args.agents}"
     jobs = [
@@ -240,6 +296,7 @@ def main() -> None:
             overrides=overrides,
             scratch=not args.no_scratch,
             skip_entropy_anneal=args.skip_entropy_anneal,
+            scratch_only=args.scratch_only,
         )
         for seed in args.seeds
     ]
@@ -248,11 +305,13 @@ def main() -> None:
             results = pool.map(run_seed, jobs)
     else:
         results = [run_seed(job) for job in jobs]
-    rows = [row for result in results for row in result["rows"]]
+    rows = mappo_rows + [row for result in results for row in result["rows"]]
 
     markdown = summary_table(rows, args)
     print(markdown)
     curves = {key: [result["curves"][key] for result in results] for key in results[0]["curves"]}
+    if mappo_curves:
+        curves = {"MAPPO 0.0": mappo_curves, **curves}
     plot_curves(
         curves,
         RESULTS_DIR / f"{name}_curves.png",
@@ -274,6 +333,7 @@ def main() -> None:
         "train_kwargs": {**TRAIN_KWARGS, **overrides},
         "lazy_kwargs": LAZY_KWARGS,
         "skip_entropy_anneal": args.skip_entropy_anneal,
+        "mappo_rows_from": None if args.mappo_rows is None else str(args.mappo_rows),
     }
     md_path, _ = write_results(name, markdown, raw)
     print(f"wrote {md_path}")

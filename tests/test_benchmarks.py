@@ -1,5 +1,7 @@
 """The benchmark helpers that decide what a result says: the reproducibility check of two suite runs."""
 
+import json
+
 import pytest
 
 from benchmarks.compare_runs import compare, mappo_benchmark_settings
@@ -95,6 +97,26 @@ def test_mappo_benchmark_results_compare_as_one_group_named_by_their_command():
     assert fine_tuned["difference"] == pytest.approx(5.0)
     assert fine_tuned["max_seed_difference"] == pytest.approx(10.0)
     assert cells[("simple_spread N=5", "MAPPO", "score")]["max_seed_difference"] == 0.0
+
+
+def test_a_scratch_only_run_takes_the_mappo_rows_of_its_seeds_from_an_earlier_run_of_the_same_settings(tmp_path):
+    from benchmarks.mappo_benchmark import build_parser, earlier_mappo_rows
+
+    command = "python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --timesteps 400000 --jobs 2 --no-scratch"
+    raw = mappo_json(command, [-56.0, -57.0, -58.0])
+    raw["curves"] = {"MAPPO 0.0": [[dict(timesteps=1, seed=seed)] for seed in (0, 1, 2)]}
+    path = tmp_path / "earlier.json"
+    path.write_text(json.dumps(raw))
+    args = build_parser().parse_args(["--seeds", "2", "0", "--scratch-only", "--mappo-rows", str(path)])
+    rows, curves = earlier_mappo_rows(path, args)
+    assert [(row["model"], row["seed"], row["det_return"]) for row in rows] == [("MAPPO", 2, -57.0), ("MAPPO", 0, -55.0)]
+    assert [curve[0]["seed"] for curve in curves] == [2, 0]
+    with pytest.raises(ValueError, match="its --agents is 3, here 5"):
+        earlier_mappo_rows(path, build_parser().parse_args(["--agents", "5", "--seeds", "0"]))
+    with pytest.raises(ValueError, match="its --timesteps is 400000, here 1000"):
+        earlier_mappo_rows(path, build_parser().parse_args(["--timesteps", "1000", "--seeds", "0"]))
+    with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[3\]"):
+        earlier_mappo_rows(path, build_parser().parse_args(["--seeds", "0", "3"]))
 
 
 def test_fixed_repeat_holds_the_action_and_counts_primitive_steps():

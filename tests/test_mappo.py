@@ -135,6 +135,9 @@ def test_rollout_defaults_are_primitive_steps_converted_to_decisions_at_the_targ
     assert make_model(n_steps=None).n_steps == 128
     assert make_model(n_steps=None, target_skip_ratio=0.4).n_steps == 77
     assert make_model(n_steps=None, target_skip_ratio=0.6).n_steps == 51
+    # the epochs likewise: 5 converted at the target keeps the gradient steps per primitive step
+    assert [make_model(n_epochs=None, target_skip_ratio=eps).n_epochs for eps in (0.0, 0.2, 0.4)] == [5, 6, 8]
+    assert make_model(n_epochs=3, target_skip_ratio=0.4).n_epochs == 3
 
 
 def test_bad_inputs():

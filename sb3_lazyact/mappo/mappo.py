@@ -77,6 +77,9 @@ INHERITED_ARGUMENTS = (
 # LazyMAPPO's default rollout in primitive steps per agent of each env copy: n_steps defaults to it converted to
 # decisions at the target (decisions_per_rollout), as LazyPPO's default n_steps is SB3 PPO's
 MAPPO_N_STEPS = 128
+# ... and its epochs per rollout: n_epochs defaults to them converted at the target (epochs_at_target), which keeps
+# the gradient steps per primitive step of a rollout of 1 - eps as many decisions
+MAPPO_N_EPOCHS = 5
 
 # What a LazyMAPPO zip restores besides the constructor arguments and the weights: the counters and statistics
 RESTORED_STATE = (
@@ -298,7 +301,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         spans about 128 primitive steps once the policy skips at the target. A rollout length in primitive steps (a
         MAPPO's) converts the same way: ``decisions_per_rollout(primitive_steps, eps)``
     :param batch_size: Decisions per mini-batch
-    :param n_epochs: Epochs per rollout
+    :param n_epochs: Epochs per rollout; default ``MAPPO_N_EPOCHS`` (5) converted at the target,
+        ``max(1, round(5 / (1 - eps)))`` (8 at eps 0.4; see :func:`sb3_lazyact.common.semi_mdp.epochs_at_target`, the
+        rule of :meth:`from_mappo`): a rollout of 1 - eps as many decisions holds 1 - eps as many mini-batches of
+        ``batch_size``, so this keeps the gradient steps per primitive step of the MAPPO with the same settings
     :param gamma: Discount per primitive step
     :param gae_lambda: GAE lambda (over decisions)
     :param clip_range: PPO clipping
@@ -352,7 +358,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         skip_lr_scale: float = 1.0,
         n_steps: int | None = None,
         batch_size: int = 256,
-        n_epochs: int = 5,
+        n_epochs: int | None = None,
         gamma: float = 0.99,
         gae_lambda: float = 0.95,
         clip_range: float = 0.2,
@@ -383,6 +389,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         target_skip_ratio = check_target_skip_ratio(target_skip_ratio, self.max_skip)
         if n_steps is None:
             n_steps = decisions_per_rollout(MAPPO_N_STEPS, target_skip_ratio)
+        if n_epochs is None:
+            n_epochs = epochs_at_target(MAPPO_N_EPOCHS, target_skip_ratio)
         check_int_at_least("n_steps", n_steps, 1, "decisions per agent of each env copy per rollout")
         check_int_at_least("batch_size", batch_size, 2, "decisions per mini-batch")
         check_ppo_arguments(
