@@ -76,8 +76,8 @@ def epochs_at_target(n_epochs: int, target_skip_ratio: float) -> int:
     Convert the epochs per rollout of a policy that decides at every primitive step (a MAPPO's) to those of a lazy
     algorithm that keeps its mini-batch size: a rollout of the same primitive span holds ``1 - eps`` as many
     decisions at the target, so ``1 - eps`` as many mini-batches per epoch, and ``max(1, round(n_epochs / (1 - eps)))``
-    epochs keep the number of gradient steps per primitive step (DESIGN lesson 4: at an equal primitive budget,
-    fewer updates was most of the lazy agent's score gap).
+    epochs keep the number of gradient steps per primitive step (at an equal primitive budget, fewer updates were
+    most of a lazy agent's score gap in a prototype measured here).
 
     :param n_epochs: Epochs per rollout of the policy that skips nothing
     :param target_skip_ratio: eps
