@@ -21,7 +21,6 @@ Writes ``results/<name>.md`` and ``.json`` (default name: ``<first>_reproducibil
 import argparse
 import json
 import math
-import shlex
 from pathlib import Path
 from typing import Any
 
@@ -37,11 +36,9 @@ def mappo_benchmark_settings(raw: dict[str, Any]) -> tuple[int, int]:
     :param raw: A ``benchmarks.mappo_benchmark`` JSON
     :return: Its number of agents and its primitive-step budget per model, read from the command that wrote it
     """
-    from benchmarks.mappo_benchmark import build_parser
+    from benchmarks.mappo_benchmark import result_arguments
 
-    words = shlex.split(raw["command"])
-    arguments = words[words.index("benchmarks.mappo_benchmark") + 1 :]
-    args = build_parser().parse_args(arguments)
+    args = result_arguments(raw)
     return int(args.agents), int(args.timesteps)
 
 

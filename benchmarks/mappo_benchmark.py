@@ -253,6 +253,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def result_arguments(raw: dict[str, Any]) -> argparse.Namespace:
+    """
+    :param raw: A result JSON of this benchmark
+    :return: The command line that wrote it, parsed (the parser's defaults where the command does not say)
+    """
+    words = shlex.split(raw["command"])
+    return build_parser().parse_args(words[words.index("benchmarks.mappo_benchmark") + 1 :])
+
+
 def earlier_mappo_rows(path: Path, args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[list[dict[str, float]]]]:
     """
     The MAPPO rows and curves of ``args.seeds`` from an earlier result of this benchmark.
@@ -263,8 +272,7 @@ def earlier_mappo_rows(path: Path, args: argparse.Namespace) -> tuple[list[dict[
     :raises ValueError: the earlier run has other agents, budget or overrides, or lacks a seed
     """
     raw = json.loads(path.read_text())
-    words = shlex.split(raw["command"])
-    earlier = build_parser().parse_args(words[words.index("benchmarks.mappo_benchmark") + 1 :])
+    earlier = result_arguments(raw)
     for key in ("agents", "timesteps", "curve_every", "set"):
         if getattr(earlier, key) != getattr(args, key):
             flag = "--" + key.replace("_", "-")
