@@ -4,7 +4,9 @@ MAPPO (LazyMAPPO with max_skip=0) against LazyMAPPO (max_skip=2) at each skip ta
 same budget of primitive steps B (``--timesteps``):
 
 - ``MAPPO``: B steps without skipping (a snapshot at B/2 is kept for the fine-tuned rows);
-- ``LazyMAPPO scratch``: B steps from a fresh model;
+- ``LazyMAPPO scratch``: B steps from a fresh model, with LazyMAPPO's default pre-training (``pretrain_fraction``:
+  the first B/2 without skipping, then B/2 constrained; results from before that default constrained from the
+  first step);
 - ``LazyMAPPO fine-tuned``: ``LazyMAPPO.from_mappo`` of the MAPPO snapshot at B/2, then B/2 constrained steps.
 
 ``n_steps`` (100) is the MAPPO's rollout in primitive steps per agent; the lazy rows get it converted to decisions
