@@ -101,9 +101,12 @@ def train_with_curve(model: LazyMAPPO, timesteps: int, curve_every: int, offset:
     return curve
 
 
-def evaluate(model: LazyMAPPO, env_fn: SpreadFactory, seed: int) -> dict[str, Any]:
-    """:return: Deterministic and stochastic evaluation numbers of ``model``"""
-    det = evaluate_lazy_mappo(model, env_fn, n_eval_episodes=DET_EPISODES, seed=1000 + seed)
+def evaluate(model: LazyMAPPO, env_fn: SpreadFactory, seed: int, det_episodes: int = DET_EPISODES) -> dict[str, Any]:
+    """
+    :param det_episodes: Deterministic episodes (the same seeded starts for every model of a seed)
+    :return: Deterministic and stochastic evaluation numbers of ``model``
+    """
+    det = evaluate_lazy_mappo(model, env_fn, n_eval_episodes=det_episodes, seed=1000 + seed)
     stoch = evaluate_lazy_mappo(model, env_fn, n_eval_episodes=STOCH_EPISODES, deterministic=False, seed=2000 + seed)
     return dict(
         det_return=det["mean_reward"],
@@ -121,7 +124,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     Train and evaluate every model of one seed.
 
     :param job: ``seed``, ``agents``, ``targets``, ``timesteps``, ``curve_every``, ``overrides`` and optionally
-        ``scratch`` (default True: also train a LazyMAPPO from scratch per target, beside the fine-tuned one) and
+        ``det_episodes`` (default ``DET_EPISODES``), ``scratch`` (default True: also train a LazyMAPPO from scratch
+        per target, beside the fine-tuned one) and
         ``skip_entropy_anneal`` (default None: LazyMAPPO's ``skip_ent_coef``; a float c: the lazy rows get
         ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01)
     :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
@@ -137,7 +141,12 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
 
     def finish(name: str, target: float, model: LazyMAPPO, curve: list[dict[str, float]], seconds: float) -> None:
         row = dict(
-            seed=seed, model=name, target=target, alpha=model.alpha, train_seconds=seconds, **evaluate(model, env_fn, seed)
+            seed=seed,
+            model=name,
+            target=target,
+            alpha=model.alpha,
+            train_seconds=seconds,
+            **evaluate(model, env_fn, seed, job.get("det_episodes", DET_EPISODES)),
         )
         rows.append(row)
         curves[f"{name} {target}"] = curve
@@ -227,6 +236,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--timesteps", type=int, default=400_000, help="primitive-step budget B of every model")
     parser.add_argument("--curve-every", type=int, default=40_000, help="primitive steps between curve points")
     parser.add_argument("--jobs", type=int, default=1, help="seeds trained in parallel processes")
+    parser.add_argument(
+        "--det-episodes",
+        type=int,
+        default=DET_EPISODES,
+        help="deterministic evaluation episodes per model (the same seeded starts for every model of a seed)",
+    )
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override hyperparameters (Python literals)")
     parser.add_argument("--name", default=None, help="base name of the result files (default mappo_spread<N>)")
     parser.add_argument(
@@ -271,11 +286,11 @@ def earlier_mappo_rows(path: Path, args: argparse.Namespace) -> tuple[list[dict[
     :param path: The earlier result's JSON
     :param args: This run's command line
     :return: The MAPPO rows and their curves, in the order of ``args.seeds``
-    :raises ValueError: the earlier run has other agents, budget or overrides, or lacks a seed
+    :raises ValueError: the earlier run has other agents, budget, overrides or evaluation episodes, or lacks a seed
     """
     raw = json.loads(path.read_text())
     earlier = result_arguments(raw)
-    for key in ("agents", "timesteps", "curve_every", "set"):
+    for key in ("agents", "timesteps", "curve_every", "set", "det_episodes"):
         if getattr(earlier, key) != getattr(args, key):
             flag = "--" + key.replace("_", "-")
             raise ValueError(f"--mappo-rows {path}: its {flag} is {getattr(earlier, key)!r}, here {getattr(args, key)!r}")
@@ -303,6 +318,7 @@ def main() -> None:
             targets=args.targets,
             timesteps=args.timesteps,
             curve_every=args.curve_every,
+            det_episodes=args.det_episodes,
             overrides=overrides,
             scratch=not args.no_scratch,
             skip_entropy_anneal=args.skip_entropy_anneal,
@@ -354,7 +370,7 @@ def summary_table(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
     lines = [
         f"simple_spread_v3 N={args.agents}, max_cycles 25, budget {args.timesteps} primitive steps per model, "
         f"seeds {args.seeds}; "
-        f"evaluation {DET_EPISODES} deterministic / {STOCH_EPISODES} stochastic episodes, return summed over agents; "
+        f"evaluation {args.det_episodes} deterministic / {STOCH_EPISODES} stochastic episodes, return summed over agents; "
         "'vs MAPPO' is (return - MAPPO's) / |MAPPO's|, + is better.",
         "",
         "| model | target | seed | det. return | det. skip ratio | det. inferences / agent-step | stoch. return "

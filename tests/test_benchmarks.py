@@ -115,6 +115,8 @@ def test_a_scratch_only_run_takes_the_mappo_rows_of_its_seeds_from_an_earlier_ru
         earlier_mappo_rows(path, build_parser().parse_args(["--agents", "5", "--seeds", "0"]))
     with pytest.raises(ValueError, match="its --timesteps is 400000, here 1000"):
         earlier_mappo_rows(path, build_parser().parse_args(["--timesteps", "1000", "--seeds", "0"]))
+    with pytest.raises(ValueError, match="its --det-episodes is 100, here 1000"):
+        earlier_mappo_rows(path, build_parser().parse_args(["--det-episodes", "1000", "--seeds", "0"]))
     with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[3\]"):
         earlier_mappo_rows(path, build_parser().parse_args(["--seeds", "0", "3"]))
 
