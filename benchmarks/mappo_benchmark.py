@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from mpe2 import simple_spread_v3
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import LinearSchedule
 
 from benchmarks.common import RESULTS_DIR, write_results
@@ -76,29 +77,58 @@ class SpreadFactory:
         return simple_spread_v3.parallel_env(N=self.n_agents, max_cycles=25, continuous_actions=False)
 
 
-def train_with_curve(model: LazyMAPPO, timesteps: int, curve_every: int, offset: int = 0) -> list[dict[str, float]]:
+class CurveCallback(BaseCallback):
     """
-    ``learn`` in chunks of ``curve_every`` primitive steps (whole rollouts, so the run is the same as one call),
-    recording the mean training episode return, the skip ratio of the last rollout and alpha after each chunk.
+    At the end of each rollout that completes ``curve_every`` primitive steps since the previous point (and at the
+    last one), a curve point: the mean training episode return, the skip ratio of the rollout and alpha.
 
-    :param offset: Primitive steps the model was trained for before (added to the curve's x values)
-    :return: One point per chunk
+    :param timesteps: The primitive steps of the ``learn`` call
+    :param curve_every: Primitive steps between points
+    :param offset: Primitive steps the model was trained for before (added to the x values)
     """
-    curve = []
-    start_steps = model.num_timesteps
-    while model.num_timesteps - start_steps < timesteps:
-        model.learn(min(curve_every, timesteps - (model.num_timesteps - start_steps)), reset_num_timesteps=False)
+
+    def __init__(self, timesteps: int, curve_every: int, offset: int = 0) -> None:
+        super().__init__()
+        self.timesteps, self.curve_every, self.offset = timesteps, curve_every, offset
+        self.points: list[dict[str, float]] = []
+
+    def _on_training_start(self) -> None:
+        self.start_steps = self.last_point = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        model = self.model
+        if (
+            model.num_timesteps - self.last_point < self.curve_every
+            and model.num_timesteps - self.start_steps < self.timesteps
+        ):
+            return
+        self.last_point = model.num_timesteps
         steps = model.rollout_buffer.data["primitive_steps"]
         returns = [info["r"] for info in model.ep_info_buffer]
-        curve.append(
+        self.points.append(
             dict(
-                timesteps=offset + model.num_timesteps,
+                timesteps=self.offset + model.num_timesteps,
                 train_return=float(np.mean(returns)) if returns else float("nan"),
                 train_skip_ratio=float(1.0 - len(steps) / max(1, int(np.sum(steps)))),
                 alpha=model.alpha,
             )
         )
-    return curve
+
+
+def train_with_curve(model: LazyMAPPO, timesteps: int, curve_every: int, offset: int = 0) -> list[dict[str, float]]:
+    """
+    One ``learn(timesteps, reset_num_timesteps=False)`` call (one call, so that LazyMAPPO's default pre-training is
+    half of it, as a user's ``learn`` gets), with a :class:`CurveCallback`.
+
+    :param offset: Primitive steps the model was trained for before (added to the curve's x values)
+    :return: One point per ``curve_every`` primitive steps
+    """
+    callback = CurveCallback(timesteps, curve_every, offset)
+    model.learn(timesteps, callback=callback, reset_num_timesteps=False)
+    return callback.points
 
 
 def evaluate(model: LazyMAPPO, env_fn: SpreadFactory, seed: int, det_episodes: int = DET_EPISODES) -> dict[str, Any]:
