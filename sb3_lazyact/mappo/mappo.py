@@ -270,7 +270,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     MAPPO pre-trained for half the budget and fine-tuned for the other half 1.4 % and 0.8 % less
     (``benchmarks/results/mappo_spread{3,5}_epochs*.md``). The count is in primitive steps and is saved with the
     model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later ``learn()``
-    does not pre-train again.
+    does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop) pre-trains
+    a fraction of the first chunk only: train in one call with SB3 callbacks for checkpoints and curves, or pre-train
+    a MAPPO (``max_skip=0``) yourself and fine-tune it with :meth:`from_mappo`.
 
     Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
     (:class:`sb3_lazyact.mappo.vec_env.ParallelEnvPool`) or, with ``num_workers``, in worker processes
