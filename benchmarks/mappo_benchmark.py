@@ -15,7 +15,7 @@ MAPPO's 5 scaled by ``1 / (1 - eps)`` (``epochs_at_target``: 8 at eps 0.4), whic
 primitive step; the rows from scratch get the MAPPO's ``n_epochs`` converted the same way, as they get its ``n_steps``.
 
 Each model is evaluated on the raw env with per-agent action queues (``evaluate_lazy_mappo``, which
-``evaluate_lazy_policy`` calls for LazyMAPPO models; 100 deterministic episodes on seeded resets,
+``evaluate_lazy_policy`` calls for LazyMAPPO models; ``--det-episodes`` (100) deterministic episodes on seeded resets,
 50 stochastic). Training curves (training episode return, training skip ratio and alpha
 against primitive steps) are logged every ``--curve-every`` steps and plotted; the first seed's LazyMAPPO at the
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
