@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from benchmarks.compare_runs import compare, mappo_benchmark_settings
@@ -310,3 +311,35 @@ def test_frontier_tables_every_deploy_rule_of_the_same_models():
     assert "default: `mean`" in "\n".join(lines)
     # cells from before the rules were recorded give no table
     assert rules_table([{"kind": "lazy", "eps": 0.5, "seed": 0}], scores) == []
+
+
+def test_pooled_mappo_runs_pair_each_lazy_seed_with_its_mappo_and_refuse_mismatched_runs():
+    from benchmarks.pool_mappo_runs import paired_differences, pool_rows
+
+    command = "python -m benchmarks.mappo_benchmark --agents 3 --seeds {} --targets 0.4 --timesteps 400000 --no-scratch"
+    first = mappo_json(command.format("0 1"), [-56.0, -60.0])  # MAPPO -55, -56: differences -1, -4
+    second = mappo_json(command.format("0 1 2"), [-56.0, -60.0, -57.0])
+    # the seeds 0 and 1 of the second run repeat the first's rows: they are kept once; its seed 2 (MAPPO -57) adds 0
+    rows, settings = pool_rows({"first": first, "second": second})
+    assert settings["agents"] == 3 and settings["det_episodes"] == 100
+    assert [(row["model"], row["seed"]) for row in rows] == [("MAPPO", 0), ("MAPPO", 1), ("MAPPO", 2)] + [
+        ("LazyMAPPO fine-tuned", seed) for seed in (0, 1, 2)
+    ]
+    (record,) = paired_differences(rows)
+    assert record["seeds"] == [0, 1, 2] and record["mappo_mean_return"] == pytest.approx(-56.0)
+    assert record["mean_difference"] == pytest.approx(-5.0 / 3)
+    assert record["difference_std"] == pytest.approx(np.std([-1.0, -4.0, 0.0], ddof=1))
+    assert record["standard_error"] == pytest.approx(record["difference_std"] / np.sqrt(3))
+    assert record["relative"] == pytest.approx((-5.0 / 3) / 56.0) and record["in_band"]
+    # a skip ratio out of [eps - 0.03, eps + 0.10] on one seed fails the band
+    rows[-1] = {**rows[-1], "det_skip_ratio": 0.36}
+    assert not paired_differences(rows)[0]["in_band"]
+    # the same seed with another return, another budget, a lazy seed without its MAPPO: refused
+    changed = mappo_json(command.format("0"), [-50.0])
+    with pytest.raises(ValueError, match=r"different LazyMAPPO fine-tuned rows for target 0\.4, seed 0"):
+        pool_rows({"first": first, "changed": changed})
+    other_budget = mappo_json(command.format("5").replace("400000", "250000"), [-50.0])
+    with pytest.raises(ValueError, match="other: its --timesteps is 250000, first's is 400000"):
+        pool_rows({"first": first, "other": other_budget})
+    with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[1\]"):
+        paired_differences([row for row in rows if (row["model"], row["seed"]) != ("MAPPO", 1)])
