@@ -29,10 +29,10 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import write_results
+from benchmarks.compare_runs import NOISE_FACTOR  # the interval reported is the mean difference +- this many SE
+from benchmarks.constraint_defaults import BAND_ABOVE, BAND_BELOW  # the deployed skip ratio's band (issue 13)
 
 SETTINGS = ("agents", "timesteps", "set", "det_episodes", "skip_entropy_anneal")
-NOISE_FACTOR = 2.0  # the interval reported is the mean difference +- this many standard errors
-BAND_BELOW, BAND_ABOVE = 0.03, 0.10  # the deployed skip ratio's band around the target (issue 13)
 
 
 def pool_rows(raws: dict[str, dict[str, Any]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
