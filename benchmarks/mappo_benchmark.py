@@ -4,7 +4,9 @@ MAPPO (LazyMAPPO with max_skip=0) against LazyMAPPO (max_skip=2) at each skip ta
 same budget of primitive steps B (``--timesteps``):
 
 - ``MAPPO``: B steps without skipping (a snapshot at B/2 is kept for the fine-tuned rows);
-- ``LazyMAPPO scratch``: B steps from a fresh model;
+- ``LazyMAPPO scratch``: B steps from a fresh model, with LazyMAPPO's default pre-training (``pretrain_fraction``:
+  the first B/2 without skipping, then B/2 constrained; results from before that default constrained from the
+  first step);
 - ``LazyMAPPO fine-tuned``: ``LazyMAPPO.from_mappo`` of the MAPPO snapshot at B/2, then B/2 constrained steps.
 
 ``n_steps`` (100) is the MAPPO's rollout in primitive steps per agent; the lazy rows get it converted to decisions
@@ -118,9 +120,8 @@ class CurveCallback(BaseCallback):
 
 def train_with_curve(model: LazyMAPPO, timesteps: int, curve_every: int, offset: int = 0) -> list[dict[str, float]]:
     """
-    One ``learn(timesteps, reset_num_timesteps=False)`` call with a :class:`CurveCallback` (the run of a user's
-    single call, whatever the model does with the budget it is given; the same as ``learn`` in chunks of
-    ``curve_every`` for every model of this benchmark so far, checked on MAPPO and a lazy model).
+    One ``learn(timesteps, reset_num_timesteps=False)`` call (one call, so that LazyMAPPO's default pre-training is
+    half of it, as a user's ``learn`` gets), with a :class:`CurveCallback`.
 
     :param offset: Primitive steps the model was trained for before (added to the curve's x values)
     :return: One point per ``curve_every`` primitive steps

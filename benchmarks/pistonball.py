@@ -222,7 +222,7 @@ def train_lazy_mappo(
 ) -> tuple[LazyMAPPO, list[dict[str, float]], float]:
     """
     LazyMAPPO at ``target_skip_ratio=target`` with every skip and multiplier setting at its default; ``n_steps``
-    (TRAIN_KWARGS', primitive steps) converted to decisions at the target.
+    (TRAIN_KWARGS', primitive steps) converted to decisions at the target; ``pretrain_fraction=0`` unless overridden.
 
     :param env_fn: The env factory
     :param timesteps: Budget, primitive steps
@@ -235,6 +235,9 @@ def train_lazy_mappo(
     start = time.perf_counter()
     kwargs = {**TRAIN_KWARGS, **overrides}
     kwargs["n_steps"] = decisions_per_rollout(kwargs["n_steps"], target)
+    # constrained from the first step, as the committed results were trained (before LazyMAPPO's default
+    # pre-training, which train_with_curve's learn() in chunks would fix at half the first chunk)
+    kwargs.setdefault("pretrain_fraction", 0.0)
     model = LazyMAPPO("CnnPolicy", env_fn, target_skip_ratio=target, seed=seed, **kwargs)
     curve = train_with_curve(model, timesteps, curve_every)
     return model, curve, time.perf_counter() - start

@@ -119,7 +119,9 @@ def force_skip(model: LazyMAPPO, skip: int) -> None:
 
 
 def make_model(env_kwargs: dict | None = None, **kwargs) -> LazyMAPPO:
-    params = dict(n_envs=1, max_skip=2, n_steps=10, batch_size=8, n_epochs=1, gamma=GAMMA, seed=0)
+    # pretrain_fraction=0: these models test the constrained phase from their first step (the pre-training that a
+    # target above 0 starts with by default has tests of its own: test_mappo_pretraining.py)
+    params = dict(n_envs=1, max_skip=2, n_steps=10, batch_size=8, n_epochs=1, gamma=GAMMA, seed=0, pretrain_fraction=0.0)
     params.update(kwargs)
     return LazyMAPPO("MlpPolicy", lambda: TargetMatchEnv(**(env_kwargs or {})), **params)
 

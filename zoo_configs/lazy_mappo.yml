@@ -7,6 +7,8 @@
 # benchmark's 5 converted likewise, round(5 / (1 - eps)) (epochs_at_target: the MAPPO's gradient steps per primitive
 # step). The paper's multi-agent targets are 0.2 and 0.4: this file uses 0.4; for 0.2 add
 #   -params target_skip_ratio:0.2 n_steps:80 n_epochs:6
+# The first half of n_timesteps is LazyMAPPO's default pre-training without skipping (pretrain_fraction 0.5 at a
+# target above 0), the second half constrained.
 
 simple_spread_v3:
   env_kwargs:

@@ -307,6 +307,19 @@ class LagrangianCallback(BaseCallback):
             return 1.0
         return self.update_interval / self.rollout_gradient_steps
 
+    def start_at(self, gradient_steps: int) -> None:
+        """
+        Begin the constraint at this point of training, the end of an unconstrained phase in which the multiplier was
+        not consulted (LazyMAPPO's ``pretrain_fraction``): no adjustment is due for the gradient steps before it (they
+        count as adjusted) and the measurement window starts empty. alpha is left as it is.
+
+        :param gradient_steps: Total gradient steps of the algorithm so far
+        """
+        self.previous_gradient_steps = int(gradient_steps)
+        self.n_adjustments = int(gradient_steps) // self.update_interval
+        self.window_decisions = 0
+        self.window_steps = 0
+
     def maybe_update(self, gradient_steps: int) -> bool:
         """
         Apply the rule once per ``update_interval`` gradient steps elapsed since the last adjustment.

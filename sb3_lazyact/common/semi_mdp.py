@@ -86,6 +86,24 @@ def epochs_at_target(n_epochs: int, target_skip_ratio: float) -> int:
     return max(1, round(n_epochs / (1.0 - target_skip_ratio)))
 
 
+def rollout_without_skipping(n_steps: int, n_epochs: int, target_skip_ratio: float) -> tuple[int, int]:
+    """
+    The inverse of :func:`decisions_per_rollout` and :func:`epochs_at_target`: the rollout length and epochs of a
+    phase that decides at every primitive step (LazyMAPPO's unconstrained pre-training, ``k = 0`` throughout) and
+    keeps the primitive span per rollout and the gradient steps per primitive step of the lazy settings at the
+    target. A rollout of ``n_steps`` decisions spans ``n_steps / (1 - eps)`` primitive steps at the target; without
+    skipping that many decisions make ``1 / (1 - eps)`` as many mini-batches, so the epochs scale by ``1 - eps``.
+    For LazyMAPPO's settings converted from a MAPPO's (100 steps and 5 epochs give 60 and 8 at eps 0.4), it gives
+    the MAPPO's back.
+
+    :param n_steps: Decisions per rollout (per env copy, per agent) of the lazy algorithm
+    :param n_epochs: Its epochs per rollout
+    :param target_skip_ratio: eps
+    :return: ``(max(1, round(n_steps / (1 - eps))), max(1, round(n_epochs * (1 - eps))))``
+    """
+    return max(1, round(n_steps / (1.0 - target_skip_ratio))), max(1, round(n_epochs * (1.0 - target_skip_ratio)))
+
+
 def decisions_at_target(primitive_steps: int, batch_size: int, target_skip_ratio: float) -> tuple[int, int]:
     """
     LazyPPO's conversion of a PPO's rollout length and mini-batch size (primitive steps) to decisions: ``n_steps``

@@ -31,7 +31,13 @@ from sb3_lazyact.common.lagrangian import (
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
 from sb3_lazyact.common.policies import default_skip_initialisation
-from sb3_lazyact.common.semi_mdp import bootstrap_truncation, decision_cost, decisions_per_rollout, epochs_at_target
+from sb3_lazyact.common.semi_mdp import (
+    bootstrap_truncation,
+    decision_cost,
+    decisions_per_rollout,
+    epochs_at_target,
+    rollout_without_skipping,
+)
 from sb3_lazyact.common.training import (
     LazyAlgorithmMixin,
     legacy_settings,
@@ -44,6 +50,7 @@ from sb3_lazyact.common.validation import (
     check_finite_step,
     check_int_at_least,
     check_lazy_settings,
+    check_non_negative_float,
     check_ppo_arguments,
 )
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, composite_action_space, decode_inner_action
@@ -96,7 +103,12 @@ RESTORED_STATE = (
     "_eval_step_budget",
     "_eval_budget_timesteps",
     "_eval_episode_length",
+    # pretrain_fraction: the primitive steps of unconstrained pre-training still to run (None: not fixed yet)
+    "_pretrain_timesteps_left",
 )
+
+# pretrain_fraction=None: the fraction of the first learn() budget pre-trained without skipping at a target above 0
+DEFAULT_PRETRAIN_FRACTION = 0.5
 
 # The keys of the torch.save dict that LazyMAPPO wrote before it was an SB3 algorithm
 PRE_SB3_SAVED_KEYS = ("policy_class", "init_kwargs", "policy", "optimizer", "lagrangian", "num_timesteps")
@@ -104,6 +116,26 @@ PRE_SB3_SAVED_KEYS = ("policy_class", "init_kwargs", "policy", "optimizer", "lag
 # Attributes of a saved multiplier that are settings (constructor arguments), not state: on load, arguments given
 # to LazyMAPPO.load override them while alpha, the counters and the measurement window are restored
 MULTIPLIER_SETTINGS = ("target_skip_ratio", "alpha_lr", "update_interval", "kp", "kd", "per_rollout", "tolerance", "measure")
+
+
+def check_pretrain_fraction(pretrain_fraction: Any, target_skip_ratio: float) -> float:
+    """
+    :param pretrain_fraction: LazyMAPPO's ``pretrain_fraction``: a float in ``[0, 1)`` or None
+    :param target_skip_ratio: eps (checked)
+    :return: The fraction; for None ``DEFAULT_PRETRAIN_FRACTION`` at a target above 0, else 0
+    :raises ValueError: naming the value given, if it is not a float in ``[0, 1)``
+    """
+    if pretrain_fraction is None:
+        return DEFAULT_PRETRAIN_FRACTION if target_skip_ratio > 0.0 else 0.0
+    value = check_non_negative_float(
+        "pretrain_fraction", pretrain_fraction, "the fraction of the first learn() budget trained without skipping"
+    )
+    if value >= 1.0:
+        raise ValueError(
+            f"pretrain_fraction must be in [0, 1) (the fraction of the first learn() budget trained without skipping; "
+            f"1 would leave no constrained phase), got {pretrain_fraction!r}"
+        )
+    return value
 
 
 def restore_multiplier_state(
@@ -224,6 +256,24 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target).
     ``max_skip=0`` is plain MAPPO with the same code.
 
+    Pre-training: training is the paper's two phases, unconstrained pre-training then constrained fine-tuning, in
+    one model. The first ``pretrain_fraction`` of the first ``learn()`` call's budget (half of it by default, at a
+    target above 0) is MAPPO with the same code: every decision takes ``k = 0``, the skip factor gets no gradient
+    (its head keeps its start, the maximum-entropy ``pi_k`` at the target), alpha is held and measures nothing,
+    and the rollouts and epochs are those of the MAPPO the lazy settings convert from
+    (:func:`sb3_lazyact.common.semi_mdp.rollout_without_skipping`: ``n_steps / (1 - eps)`` decisions and
+    ``n_epochs * (1 - eps)`` epochs, 100 and 5 for 60 and 8 at eps 0.4). At its end the action head's ``k = 0``
+    column is copied to every k, as :meth:`from_mappo` does, and the constrained phase starts (the multiplier's
+    counters at that point, see :meth:`sb3_lazyact.LagrangianCallback.start_at`; the optimiser carries on). The
+    reason is measured: on simple_spread at eps 0.4 and an equal primitive budget, skipping from the first step
+    (``pretrain_fraction=0``) returned 3.7 % (N=3, five seeds) and 3.1 % (N=5, two seeds) less than MAPPO, a
+    MAPPO pre-trained for half the budget and fine-tuned for the other half 1.4 % and 0.8 % less
+    (``benchmarks/results/mappo_spread{3,5}_epochs*.md``). The count is in primitive steps and is saved with the
+    model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later ``learn()``
+    does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop) pre-trains
+    a fraction of the first chunk only: train in one call with SB3 callbacks for checkpoints and curves, or pre-train
+    a MAPPO (``max_skip=0``) yourself and fine-tune it with :meth:`from_mappo`.
+
     Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
     (:class:`sb3_lazyact.mappo.vec_env.ParallelEnvPool`) or, with ``num_workers``, in worker processes
     (:class:`sb3_lazyact.mappo.vec_env.SubprocParallelEnvPool`). SuperSuit's preprocessing wrappers on the
@@ -264,6 +314,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param num_workers: Worker processes stepping the copies (0: in this process)
     :param max_skip: K, the largest skip length
     :param target_skip_ratio: eps, in ``[0, K / (K + 1))``; 0 keeps alpha at 0
+    :param pretrain_fraction: Fraction of the first ``learn()`` call's ``total_timesteps`` trained as MAPPO, without
+        skipping, before the constrained phase (see "Pre-training" above), in ``[0, 1)``. None (default):
+        ``DEFAULT_PRETRAIN_FRACTION`` (0.5) at a target above 0, 0 at target 0 (nothing to constrain);
+        :meth:`from_mappo` sets 0 (its MAPPO is the pre-training). 0 constrains from the first step
     :param cost_type: ``"ratio"``: cost ``1 - (1 - eps) * n`` per decision; ``"constant"``: 1 per decision
         (the LazyAct authors' form)
     :param cost_horizon: ``"myopic"`` (cost advantage ``c_t - C(s_t)``) or ``"discounted"``
@@ -342,6 +396,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         num_workers: int = 0,
         max_skip: int = 2,
         target_skip_ratio: float = 0.0,
+        pretrain_fraction: float | None = None,
         cost_type: str = "ratio",
         cost_horizon: str = "myopic",
         alpha_lr: float = 2.0,
@@ -387,6 +442,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         check_int_at_least("n_envs", n_envs, 1, "env copies")
         check_int_at_least("num_workers", num_workers, 0, "worker processes; 0 steps the env copies in this process")
         target_skip_ratio = check_target_skip_ratio(target_skip_ratio, self.max_skip)
+        self.pretrain_fraction = check_pretrain_fraction(pretrain_fraction, target_skip_ratio)
         if n_steps is None:
             n_steps = decisions_per_rollout(MAPPO_N_STEPS, target_skip_ratio)
         if n_epochs is None:
@@ -438,6 +494,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         )
         super().__init__(policy=policy, env=None, **on_policy_arguments(locals()))  # type: ignore[arg-type]
         self._init_lazy_settings(locals())
+        # fixed by the first learn() (see pretrain_fraction); the flag is that of the rollout being trained
+        self._pretrain_timesteps_left: int | None = None
+        self._rollout_pretraining = False
         self.env_fn = env_fn
         self.n_envs = n_envs
         self.num_workers = num_workers
@@ -502,6 +561,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             "_episode_returns",
             "_episode_lengths",
             "_needs_reset",
+            "_rollout_pretraining",
             "_last_obs",
             "_last_episode_starts",
             "_last_original_obs",
@@ -549,7 +609,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         The skip head starts with zero weights and a bias: by default, as in ``LazyPPO.from_ppo``, the maximum-entropy
         ``pi_k`` whose skip ratio is ``target_skip_ratio`` (see
         :func:`sb3_lazyact.common.policies.default_skip_initialisation`). The optimiser and the counters start
-        afresh; ``num_timesteps`` counts the fine-tuning steps.
+        afresh; ``num_timesteps`` counts the fine-tuning steps. The model does not pre-train again
+        (``pretrain_fraction=0``): the MAPPO was its pre-training.
 
         Hyperparameters (``n_envs``, learning rate, rollout and PPO settings, ``normalize_value``, ``use_agent_id``,
         ``seed``, ``policy_kwargs``, the policy class) default to the MAPPO's; ``kwargs`` override them and pass any
@@ -591,6 +652,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         # ... and a rollout of 1 - eps as many decisions holds 1 - eps as many mini-batches of the kept batch_size, so
         # the epochs scale by 1 / (1 - eps) to keep the MAPPO's gradient steps per primitive step
         arguments["n_epochs"] = epochs_at_target(mappo_model.n_epochs, target_skip_ratio)
+        # the MAPPO is the pre-training
+        arguments["pretrain_fraction"] = 0.0
         # the MAPPO's own skip initialisation (that of k = 0 only) does not carry over
         policy_kwargs = {
             name: value
@@ -750,8 +813,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             start_time=pending.start_time,
         )
         # the multiplier measures the steps the decision ran, or those the deployed policy would have planned there
-        # (with "evaluation" it measures evaluation episodes instead: _measure_deployed_episodes)
-        self.lagrangian_callback.record_decisions([pending.steps], [pending.deployed_skip])
+        # (with "evaluation" it measures evaluation episodes instead: _measure_deployed_episodes); nothing while
+        # pre-training, where k = 0 was imposed (its decisions run one step, so none is still pending after it)
+        if not self._rollout_pretraining:
+            self.lagrangian_callback.record_decisions([pending.steps], [pending.deployed_skip])
 
     def _play_deployed_episodes(self, n_episodes: int, seed: int) -> dict[str, Any]:
         """
@@ -794,7 +859,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             obs_tensor = th.as_tensor(observations, device=self.device)
             mask_tensor = None if masks is None else th.as_tensor(masks, device=self.device)
             actions, skip_log_probs, action_log_probs, deployed_skips = self.policy.act_with_deployed_skip(
-                obs_tensor, mask_tensor
+                obs_tensor, mask_tensor, skip_nothing=self._rollout_pretraining
             )
         values, cost_values = self._critic_values(critic_observations)
         actions_np = actions.cpu().numpy()
@@ -954,18 +1019,26 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         :param env: The env pool (default: the model's)
         :param callback: Callback run at each primitive step of the vectorised env (None: none, e.g. outside ``learn``)
         :param rollout_buffer: The buffer (default: the model's)
-        :param n_rollout_steps: Decisions per agent of each env copy (default: ``n_steps``)
+        :param n_rollout_steps: Decisions per agent of each env copy (default: ``n_steps``); in a rollout of the
+            pre-training (see ``pretrain_fraction``) converted to ``n_rollout_steps / (1 - eps)``, the steps they
+            span at the target (:func:`~sb3_lazyact.common.semi_mdp.rollout_without_skipping`)
         :return: False if a callback stopped training
         """
         assert env is None or env is self.env, "LazyMAPPO collects rollouts in its own env pool"
         assert rollout_buffer is None or rollout_buffer is self.rollout_buffer, "LazyMAPPO fills its own buffer"
         n_rollout_steps = self.n_steps if n_rollout_steps is None else n_rollout_steps
+        self._rollout_pretraining = bool(self._pretrain_timesteps_left)
+        if self._rollout_pretraining:  # decisions at the target, converted to steps that decide every time
+            n_rollout_steps = rollout_without_skipping(n_rollout_steps, self.n_epochs, self.target_skip_ratio)[0]
         if self._needs_reset:
             self._reset_all()
         self.rollout_buffer.reset()
-        self._measure_deployed_policy_if_due()
-        self.lagrangian_callback.maybe_update(self._n_gradient_steps)
+        if not self._rollout_pretraining:
+            self._measure_deployed_policy_if_due()
+            self.lagrangian_callback.maybe_update(self._n_gradient_steps)
         self.logger.record("lazyact/alpha", self.alpha)
+        self.logger.record("lazyact/pretraining", float(self._rollout_pretraining))
+        start_timesteps = self.num_timesteps
         self.policy.set_training_mode(False)
         if callback is not None:
             callback.on_rollout_start()
@@ -980,6 +1053,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
                 if not callback.on_step():
                     return False
         self._flush()
+        if self._rollout_pretraining:
+            self._pretrain_timesteps_left = max(0, int(self._pretrain_timesteps_left) - (self.num_timesteps - start_timesteps))
         self.rollout_buffer.compute_returns_and_advantage(myopic_cost=self.cost_horizon == "myopic")
         if callback is not None:
             callback.update_locals(locals())
@@ -987,23 +1062,35 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         return True
 
     def train(self) -> None:
-        """PPO epochs over the decisions of the rollout buffer (:func:`~sb3_lazyact.common.losses.lazy_ppo_loss`)."""
+        """
+        PPO epochs over the decisions of the rollout buffer (:func:`~sb3_lazyact.common.losses.lazy_ppo_loss`). A
+        rollout of the pre-training (see ``pretrain_fraction``) trains as MAPPO: the epochs of
+        :func:`~sb3_lazyact.common.semi_mdp.rollout_without_skipping`, no gradient to the skip factor (k = 0 was
+        imposed, not chosen) and none to the cost critic; the last one ends the pre-training.
+        """
         buffer = self.rollout_buffer
         if len(buffer) == 0:
             return
+        pretraining = self._rollout_pretraining
         self._update_learning_rate(self.policy.optimizer)
         if self.normalize_value:
             self.value_normalizer.update(buffer.data["returns"].astype(np.float64))
         value_scale = self._value_scale() if self.normalize_value else None
         coefficients = self._loss_coefficients(float(self.clip_range), lagrangian_scale=self.lagrangian_scale)
+        n_epochs = self.n_epochs
+        if pretraining:
+            coefficients = coefficients._replace(skip_ent_coef=0.0, cost_vf_coef=0.0)
+            n_epochs = rollout_without_skipping(self.n_steps, self.n_epochs, self.target_skip_ratio)[1]
         alpha = self.alpha
         self.policy.set_training_mode(True)
         losses = LossLog()
-        for _ in range(self.n_epochs):
+        for _ in range(n_epochs):
             for batch in buffer.get(self.batch_size, value_scale):
                 skip_log_prob, action_log_prob, skip_entropy, action_entropy = self.policy.evaluate_actions(
                     batch.observations, batch.actions, batch.masks
                 )
+                if pretraining:  # the skip factor's terms stay out of the gradient
+                    skip_log_prob, skip_entropy = batch.old_skip_log_prob, skip_entropy.detach()
                 values, cost_values = self.policy.values(batch.critic_observations)
                 lazy_loss = lazy_ppo_loss(
                     batch,
@@ -1035,6 +1122,22 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.logger.record("train/explained_variance", float(explained_variance(data["values"], data["returns"])))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self._record_lazyact(data["primitive_steps"], losses.cost_value_losses)
+        if pretraining and self._pretrain_timesteps_left == 0:
+            self._end_pretraining()
+
+    def _end_pretraining(self) -> None:
+        """
+        The switch from the pre-training to the constrained phase: the action head's ``k = 0`` column (the only one
+        trained) is copied to every k, as :meth:`from_mappo` copies a MAPPO's, so the model acts as the pre-trained
+        policy did whatever k it chooses; the multiplier and the evaluation budget start counting now.
+        """
+        with th.no_grad():
+            action_net = self.policy.action_net
+            latent_dim = action_net.in_features - (self.max_skip + 1)
+            action_net.weight[:, latent_dim + 1 :] = action_net.weight[:, latent_dim : latent_dim + 1]
+        self.lagrangian_callback.start_at(self._n_gradient_steps)
+        self._eval_step_budget = 0.0
+        self._eval_budget_timesteps = self.num_timesteps
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         given = callback if isinstance(callback, list) else [callback] if isinstance(callback, BaseCallback) else []
@@ -1064,6 +1167,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             self._last_obs = None  # a loaded model: its copies start afresh
         # SB3 resets the pool (all copies, seeded by set_random_seed) when it restarts the count or has no observations
         resets = reset_num_timesteps or self._last_obs is None
+        if self._pretrain_timesteps_left is None:  # the first learn() fixes the pre-training's length
+            self._pretrain_timesteps_left = round(self.pretrain_fraction * total_timesteps)
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if resets:
             self._start_episodes()
@@ -1217,6 +1322,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         )
         # saved before LazyMAPPO had LazyPPO's constraint defaults: it loads with the settings it was trained with
         arguments.update(legacy_settings(data))
+        if "pretrain_fraction" not in data:  # saved before pre-training existed: trained constrained from the start
+            arguments["pretrain_fraction"] = 0.0
         arguments.update(kwargs)
         model = cls(policy_class, env_fn, device=device, _init_setup_model=False, **arguments)  # type: ignore[arg-type]
         saved, current = data.get("env_signature"), model.env_signature
@@ -1227,6 +1334,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         for name in RESTORED_STATE:
             if name in data:
                 setattr(model, name, data[name])
+        if "_pretrain_timesteps_left" not in data:
+            model._pretrain_timesteps_left = 0
         model._setup_model()
         model.set_parameters(params, exact_match=True, device=device)
         # the saved optimiser state brings back the saved learning rates and scales: the model's own ones apply

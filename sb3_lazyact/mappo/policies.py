@@ -219,17 +219,20 @@ class LazyMAPPOPolicy(LazyActorCriticPolicy):
         return self.act_with_deployed_skip(observations, masks, deterministic)[:3]  # type: ignore[return-value]
 
     def act_with_deployed_skip(
-        self, observations: th.Tensor, masks: Any = None, deterministic: bool = False
+        self, observations: th.Tensor, masks: Any = None, deterministic: bool = False, skip_nothing: bool = False
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """
         :meth:`act`, plus the skip length the deployed policy (``deterministic=True``, the ``deterministic_skip``
         rule) would take at each state, from the same forward pass (what the multiplier measures with
         ``alpha_measure="deployed"``).
 
+        :param skip_nothing: Take ``k = 0`` at every row instead of choosing k, and the action given it (the
+            unconstrained pre-training of :class:`sb3_lazyact.LazyMAPPO`)
         :return: The outputs of :meth:`act` and the deployed skip lengths (int64, shape ``(batch,)``)
         """
         distribution = self.distribution(observations, masks)
-        actions = distribution.get_actions(deterministic=deterministic)
+        skips = th.zeros(len(observations), dtype=th.long, device=observations.device) if skip_nothing else None
+        actions = distribution.get_actions(deterministic=deterministic, skips=skips)
         skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
         deployed_skips = deterministic_skip_length(distribution.skip_distribution.distribution.logits, self.deterministic_skip)
         return actions, skip_log_prob, action_log_prob, deployed_skips

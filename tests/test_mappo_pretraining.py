@@ -1,0 +1,153 @@
+"""LazyMAPPO's unconstrained pre-training (``pretrain_fraction``): MAPPO with the same code for the first part of the
+first learn() budget, then the constrained phase; its count survives save, load and resumed learning."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_lazyact import LazyMAPPO
+from sb3_lazyact.common.semi_mdp import rollout_without_skipping
+from tests.test_mappo import TargetMatchEnv, force_skip, make_model
+
+
+class RolloutLog(BaseCallback):
+    """What each rollout held (logged at its end, before its train()); stops training at ``stop_at`` steps."""
+
+    def __init__(self, stop_at: int | None = None) -> None:
+        super().__init__()
+        self.rows: list[dict] = []
+        self.stop_at = stop_at
+
+    def _on_step(self) -> bool:
+        return self.stop_at is None or self.model.num_timesteps < self.stop_at
+
+    def _on_rollout_end(self) -> None:
+        model = self.model
+        self.rows.append(
+            dict(
+                pretraining=model._rollout_pretraining,
+                steps=model.rollout_buffer.data["primitive_steps"].copy(),
+                gradient_steps=model._n_gradient_steps,
+                window_steps=model.lagrangian_callback.window_steps,
+                skip_weight=model.policy.skip_net.weight.detach().clone(),
+                skip_bias=model.policy.skip_net.bias.detach().clone(),
+                action_weight=model.policy.action_net.weight.detach().clone(),
+                alpha=model.alpha,
+            )
+        )
+
+
+def long_episode_model(**kwargs) -> LazyMAPPO:
+    # two copies of three agents, episodes of 100 steps; 6 decisions of each agent per rollout, 4 epochs of 6
+    params = dict(
+        env_kwargs=dict(die_agent=None, max_steps=100),
+        n_envs=2,
+        n_steps=6,
+        batch_size=6,
+        n_epochs=4,
+        target_skip_ratio=0.5,
+        alpha_lr=1.0,
+        alpha_measure="sampled",
+        initial_alpha=0.3,
+    )
+    params.update(kwargs)
+    return make_model(**params)
+
+
+def test_the_default_pre_trains_half_the_first_budget_at_a_target_and_none_at_zero():
+    assert LazyMAPPO("MlpPolicy", TargetMatchEnv, target_skip_ratio=0.4, n_envs=1).pretrain_fraction == 0.5
+    assert LazyMAPPO("MlpPolicy", TargetMatchEnv, n_envs=1).pretrain_fraction == 0.0
+    given = LazyMAPPO("MlpPolicy", TargetMatchEnv, target_skip_ratio=0.4, pretrain_fraction=0.2, n_envs=1)
+    assert given.pretrain_fraction == 0.2
+
+
+def test_from_mappo_does_not_pre_train_again():
+    mappo = make_model(max_skip=0)
+    assert LazyMAPPO.from_mappo(mappo, TargetMatchEnv, target_skip_ratio=0.4).pretrain_fraction == 0.0
+    assert LazyMAPPO.from_mappo(mappo, TargetMatchEnv, target_skip_ratio=0.4, pretrain_fraction=0.3).pretrain_fraction == 0.3
+
+
+@pytest.mark.parametrize("value", [1.0, 1.5, -0.1, float("nan"), "half", True])
+def test_a_bad_pretrain_fraction_is_refused_by_name(value):
+    with pytest.raises(ValueError, match=r"pretrain_fraction must be .*got"):
+        LazyMAPPO("MlpPolicy", TargetMatchEnv, target_skip_ratio=0.4, pretrain_fraction=value, n_envs=1)
+
+
+def test_rollout_without_skipping_inverts_the_conversions_at_the_target():
+    assert rollout_without_skipping(60, 8, 0.4) == (100, 5)
+    assert rollout_without_skipping(80, 6, 0.2) == (100, 5)
+    assert rollout_without_skipping(77, 5, 0.0) == (77, 5)
+    assert rollout_without_skipping(1, 1, 0.8) == (5, 1)
+
+
+def test_the_pre_training_is_mappo_and_the_constrained_phase_starts_after_it():
+    model = long_episode_model(pretrain_fraction=0.25)
+    force_skip(model, 2)  # a skip head that would skip at every decision
+    log = RolloutLog()
+    model.learn(96, callback=log)
+    pre_steps, pre_epochs = rollout_without_skipping(6, 4, 0.5)
+    assert (pre_steps, pre_epochs) == (12, 2)
+    first, second = log.rows[0], log.rows[1]
+    # the first 24 primitive steps (a quarter of 96): one rollout of 12 steps per copy, k = 0 at every decision
+    assert first["pretraining"] and not second["pretraining"]
+    assert len(first["steps"]) == 2 * 3 * pre_steps and np.all(first["steps"] == 1)
+    # nothing was measured and alpha was held
+    assert first["window_steps"] == 0 and first["alpha"] == pytest.approx(0.3) and second["alpha"] == pytest.approx(0.3)
+    # MAPPO's epochs: 2 epochs of 72 / 6 mini-batches
+    assert second["gradient_steps"] == pre_epochs * 72 // 6
+    # the skip head kept its start; the action head's k = 0 column went to every k
+    th.testing.assert_close(second["skip_weight"], first["skip_weight"])
+    th.testing.assert_close(second["skip_bias"], first["skip_bias"])
+    latent_dim = model.policy.action_net.in_features - 3
+    trained_column = second["action_weight"][:, latent_dim]
+    assert not th.allclose(trained_column, first["action_weight"][:, latent_dim])
+    for k in (1, 2):
+        th.testing.assert_close(second["action_weight"][:, latent_dim + k], trained_column)
+    # then the model skips as its head says and the multiplier measures and moves
+    assert np.all(second["steps"] == 3)
+    assert all(not row["pretraining"] for row in log.rows[1:])
+    assert model._pretrain_timesteps_left == 0
+    assert model.lagrangian_callback.n_adjustments >= 1 and model.alpha != pytest.approx(0.3)
+
+
+def test_the_pre_training_count_is_saved_loaded_and_resumed_and_runs_once(tmp_path):
+    model = long_episode_model(pretrain_fraction=0.75)
+    # 96 steps: 72 of pre-training, three rollouts of 24; stopped one step into the second rollout
+    model.learn(96, callback=RolloutLog(stop_at=26))
+    assert model._pretrain_timesteps_left == 72 - 24
+    model.save(tmp_path / "m.zip")
+    loaded = LazyMAPPO.load(tmp_path / "m.zip", lambda: TargetMatchEnv(die_agent=None, max_steps=100))
+    assert loaded.pretrain_fraction == 0.75 and loaded._pretrain_timesteps_left == 48
+    log = RolloutLog()
+    loaded.learn(96, callback=log, reset_num_timesteps=False)
+    assert [row["pretraining"] for row in log.rows[:3]] == [True, True, False]
+    assert loaded._pretrain_timesteps_left == 0
+    again = RolloutLog()
+    loaded.learn(48, callback=again, reset_num_timesteps=False)
+    loaded.learn(48, callback=again)  # a new count of steps does not start a new pre-training either
+    assert again.rows and not any(row["pretraining"] for row in again.rows)
+
+
+def test_a_model_saved_before_pre_training_existed_loads_without_it(tmp_path):
+    model = long_episode_model(pretrain_fraction=0.0)
+    model.learn(24)
+    path = tmp_path / "old.zip"
+    model.save(path)
+    # the file as the previous release wrote it: without the setting and the count
+    with zipfile.ZipFile(path) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    del data["pretrain_fraction"], data["_pretrain_timesteps_left"]
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)
+    loaded = LazyMAPPO.load(path, lambda: TargetMatchEnv(die_agent=None, max_steps=100))
+    assert loaded.pretrain_fraction == 0.0 and loaded._pretrain_timesteps_left == 0
+    log = RolloutLog()
+    loaded.learn(24, callback=log, reset_num_timesteps=False)
+    assert not any(row["pretraining"] for row in log.rows)
