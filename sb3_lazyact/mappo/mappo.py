@@ -791,7 +791,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             ``cost_horizon="discounted"``)
         """
         reward = pending.reward
-        cost = decision_cost(1.0, pending.steps, self.cost_type, self.target_skip_ratio)
+        # pre-training is MAPPO: its decisions cost what a MAPPO's do (those of target 0, as from_mappo's MAPPO saw)
+        cost_target = 0.0 if self._rollout_pretraining else self.target_skip_ratio
+        cost = decision_cost(1.0, pending.steps, self.cost_type, cost_target)
         if bootstrap is not None:
             reward, cost = bootstrap_truncation(reward, cost, self.gamma**pending.steps, *bootstrap, self.cost_horizon)
         self.rollout_buffer.add(
@@ -1065,8 +1067,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         """
         PPO epochs over the decisions of the rollout buffer (:func:`~sb3_lazyact.common.losses.lazy_ppo_loss`). A
         rollout of the pre-training (see ``pretrain_fraction``) trains as MAPPO: the epochs of
-        :func:`~sb3_lazyact.common.semi_mdp.rollout_without_skipping`, no gradient to the skip factor (k = 0 was
-        imposed, not chosen) and none to the cost critic; the last one ends the pre-training.
+        :func:`~sb3_lazyact.common.semi_mdp.rollout_without_skipping` and no gradient to the skip factor (k = 0 was
+        imposed, not chosen); the cost critic learns the costs of target 0, as a MAPPO's does. The last one ends the
+        pre-training.
         """
         buffer = self.rollout_buffer
         if len(buffer) == 0:
@@ -1079,7 +1082,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         coefficients = self._loss_coefficients(float(self.clip_range), lagrangian_scale=self.lagrangian_scale)
         n_epochs = self.n_epochs
         if pretraining:
-            coefficients = coefficients._replace(skip_ent_coef=0.0, cost_vf_coef=0.0)
+            coefficients = coefficients._replace(skip_ent_coef=0.0)
             n_epochs = rollout_without_skipping(self.n_steps, self.n_epochs, self.target_skip_ratio)[1]
         alpha = self.alpha
         self.policy.set_training_mode(True)
@@ -1127,14 +1130,17 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
 
     def _end_pretraining(self) -> None:
         """
-        The switch from the pre-training to the constrained phase: the action head's ``k = 0`` column (the only one
-        trained) is copied to every k, as :meth:`from_mappo` copies a MAPPO's, so the model acts as the pre-trained
-        policy did whatever k it chooses; the multiplier and the evaluation budget start counting now.
+        The switch from the pre-training to the constrained phase, what :meth:`from_mappo` does to a MAPPO: the action
+        head's ``k = 0`` column (the only one trained) is copied to every k, so the model acts as the pre-trained
+        policy did whatever k it chooses, and the optimiser's state starts afresh (Adam's moments and step counts:
+        carried over, the parameters that had zero gradients so far, the k > 0 columns, would take steps several
+        times the learning rate at first); the multiplier and the evaluation budget start counting now.
         """
         with th.no_grad():
             action_net = self.policy.action_net
             latent_dim = action_net.in_features - (self.max_skip + 1)
             action_net.weight[:, latent_dim + 1 :] = action_net.weight[:, latent_dim : latent_dim + 1]
+        self.policy.optimizer.state.clear()
         self.lagrangian_callback.start_at(self._n_gradient_steps)
         self._eval_step_budget = 0.0
         self._eval_budget_timesteps = self.num_timesteps
