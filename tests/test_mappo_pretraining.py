@@ -151,3 +151,65 @@ def test_a_model_saved_before_pre_training_existed_loads_without_it(tmp_path):
     log = RolloutLog()
     loaded.learn(24, callback=log, reset_num_timesteps=False)
     assert not any(row["pretraining"] for row in log.rows)
+
+
+class PhaseSwitchLog(BaseCallback):
+    """The policy's parameters and the optimiser's state when the second rollout starts (after the first train())."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.parameters: dict[str, th.Tensor] | None = None
+        self.optimizer_state_size: int | None = None
+        self.first_costs: np.ndarray | None = None
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.first_costs is None:
+            self.first_costs = self.model.rollout_buffer.data["costs"].copy()
+
+    def _on_rollout_start(self) -> None:
+        if self.first_costs is not None and self.parameters is None:
+            self.parameters = {name: value.detach().clone() for name, value in self.model.policy.named_parameters()}
+            self.optimizer_state_size = len(self.model.policy.optimizer.state)
+
+
+def test_the_pre_training_reproduces_a_mappo_of_the_same_weights_then_starts_a_fresh_optimiser():
+    # the MAPPO's settings (12 steps, 2 epochs) are what the lazy ones (6 decisions, 4 epochs at eps 0.5) convert from
+    env_kwargs = dict(die_agent=None, max_steps=100)
+    mappo = make_model(max_skip=0, env_kwargs=env_kwargs, n_envs=2, n_steps=12, batch_size=6, n_epochs=2)
+    lazy = long_episode_model(pretrain_fraction=0.5)
+    assert rollout_without_skipping(lazy.n_steps, lazy.n_epochs, lazy.target_skip_ratio) == (12, 2)
+    # the same weights: the lazy action head's k = 0 column is the MAPPO's only one
+    lazy_state = lazy.policy.state_dict()
+    for name, value in mappo.policy.state_dict().items():
+        if name == "action_net.weight":
+            lazy_state[name][:, : value.shape[1]] = value
+        elif not name.startswith("skip_net"):
+            lazy_state[name].copy_(value)
+    lazy.policy.load_state_dict(lazy_state)
+    # the MAPPO draws no k either (its single skip length would take random numbers the lazy model does not)
+    act = mappo.policy.act_with_deployed_skip
+    mappo.policy.act_with_deployed_skip = lambda obs, masks=None, deterministic=False, skip_nothing=False: act(
+        obs, masks, deterministic, skip_nothing=True
+    )
+    th.manual_seed(0)
+    np.random.seed(0)
+    mappo.learn(24)  # one rollout of 12 steps in each of the 2 copies
+    th.manual_seed(0)
+    np.random.seed(0)
+    log = PhaseSwitchLog()
+    lazy.learn(48, callback=log)  # 24 steps of pre-training, then the constrained phase
+    assert log.parameters is not None
+    # every decision of the pre-training cost what a MAPPO's does: 1 - 1 * 1 = 0 (cost_type "ratio" at target 0)
+    np.testing.assert_array_equal(log.first_costs, 0.0)
+    for name, value in mappo.policy.named_parameters():
+        if name.startswith("skip_net"):
+            continue
+        trained = log.parameters[name]
+        if name == "action_net.weight":
+            trained = trained[:, : value.shape[1]]
+        th.testing.assert_close(trained, value.detach(), atol=1e-6, rtol=0.0, msg=name)
+    # the switch starts the optimiser afresh, as from_mappo's new model has one
+    assert len(mappo.policy.optimizer.state) > 0 and log.optimizer_state_size == 0
