@@ -9,8 +9,10 @@ from sb3_lazyact.common.semi_mdp import decisions_per_rollout
 from sb3_lazyact.mappo import evaluate_lazy_mappo
 
 # benchmarks/mappo_benchmark.py's MAPPO hyperparameters (none of the skip head or the multiplier: those are the
-# defaults); its rollout of 100 primitive steps per agent is converted to decisions at the target
-TRAIN_KWARGS = dict(n_envs=8, batch_size=800, n_epochs=5, learning_rate=7e-4)
+# defaults); its rollout of 100 primitive steps per agent is converted to decisions at the target, and its 5 epochs
+# are LazyMAPPO's default n_epochs, converted likewise (epochs_at_target), so that the default pre-training
+# (half the budget) runs the benchmark's MAPPO
+TRAIN_KWARGS = dict(n_envs=8, batch_size=800, learning_rate=7e-4)
 PRIMITIVE_N_STEPS = 100
 
 

@@ -260,19 +260,23 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     one model. The first ``pretrain_fraction`` of the first ``learn()`` call's budget (half of it by default, at a
     target above 0) is MAPPO with the same code: every decision takes ``k = 0``, the skip factor gets no gradient
     (its head keeps its start, the maximum-entropy ``pi_k`` at the target), alpha is held and measures nothing,
-    and the rollouts and epochs are those of the MAPPO the lazy settings convert from
+    the decisions cost what a MAPPO's do (those of target 0, which the cost critic learns as a MAPPO's does), and
+    the rollouts and epochs are those of the MAPPO the lazy settings convert from
     (:func:`sb3_lazyact.common.semi_mdp.rollout_without_skipping`: ``n_steps / (1 - eps)`` decisions and
-    ``n_epochs * (1 - eps)`` epochs, 100 and 5 for 60 and 8 at eps 0.4). At its end the action head's ``k = 0``
-    column is copied to every k, as :meth:`from_mappo` does, and the constrained phase starts (the multiplier's
-    counters at that point, see :meth:`sb3_lazyact.LagrangianCallback.start_at`; the optimiser carries on). The
-    reason is measured: on simple_spread at eps 0.4 and an equal primitive budget, skipping from the first step
-    (``pretrain_fraction=0``) returned 3.7 % (N=3, five seeds) and 3.1 % (N=5, two seeds) less than MAPPO, a
-    MAPPO pre-trained for half the budget and fine-tuned for the other half 1.4 % and 0.8 % less
-    (``benchmarks/results/mappo_spread{3,5}_epochs*.md``). The count is in primitive steps and is saved with the
-    model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later ``learn()``
-    does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop) pre-trains
-    a fraction of the first chunk only: train in one call with SB3 callbacks for checkpoints and curves, or pre-train
-    a MAPPO (``max_skip=0``) yourself and fine-tune it with :meth:`from_mappo`.
+    ``n_epochs * (1 - eps)`` epochs, 100 and 5 for 60 and 8 at eps 0.4). Given a MAPPO's weights and random
+    numbers it ends with that MAPPO's weights (tested). At its end the model is turned into what
+    :meth:`from_mappo` makes of a MAPPO: the action head's ``k = 0`` column is copied to every k and the
+    optimiser's state starts afresh; then the constrained phase starts (the multiplier's counters at that point,
+    see :meth:`sb3_lazyact.LagrangianCallback.start_at`). Measured on simple_spread at eps 0.4 and an equal
+    primitive budget, against MAPPO: N=3 over eleven seeds, skipping from the first step (``pretrain_fraction=0``)
+    -4.4 %, the pre-training -0.7 %, a MAPPO fine-tuned by :meth:`from_mappo` +0.9 % (standard errors 2.5, 3.6 and
+    1.3 %); N=5 over four seeds +0.6 %, +0.6 % and -1.0 %
+    (``benchmarks/results/mappo_spread{3,5}_eps04_pretrain_pooled.md``): the pre-training's mean is the nearest to
+    MAPPO's on N=3, but no two of the three differ by two standard errors. The count is in primitive steps and is
+    saved with the model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later
+    ``learn()`` does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop)
+    pre-trains a fraction of the first chunk only: train in one call with SB3 callbacks for checkpoints and curves,
+    or pre-train a MAPPO (``max_skip=0``) yourself and fine-tune it with :meth:`from_mappo`.
 
     Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
     (:class:`sb3_lazyact.mappo.vec_env.ParallelEnvPool`) or, with ``num_workers``, in worker processes
