@@ -175,30 +175,26 @@ class PhaseSwitchLog(BaseCallback):
             self.optimizer_state_size = len(self.model.policy.optimizer.state)
 
 
-def test_the_pre_training_reproduces_a_mappo_of_the_same_weights_then_starts_a_fresh_optimiser():
+def test_the_pre_training_is_the_mappo_of_the_same_seed_then_starts_a_fresh_optimiser():
     # the MAPPO's settings (12 steps, 2 epochs) are what the lazy ones (6 decisions, 4 epochs at eps 0.5) convert from
     env_kwargs = dict(die_agent=None, max_steps=100)
-    mappo = make_model(max_skip=0, env_kwargs=env_kwargs, n_envs=2, n_steps=12, batch_size=6, n_epochs=2)
-    lazy = long_episode_model(pretrain_fraction=0.5)
-    assert rollout_without_skipping(lazy.n_steps, lazy.n_epochs, lazy.target_skip_ratio) == (12, 2)
-    # the same weights: the lazy action head's k = 0 column is the MAPPO's only one
-    lazy_state = lazy.policy.state_dict()
-    for name, value in mappo.policy.state_dict().items():
-        if name == "action_net.weight":
-            lazy_state[name][:, : value.shape[1]] = value
-        elif not name.startswith("skip_net"):
-            lazy_state[name].copy_(value)
-    lazy.policy.load_state_dict(lazy_state)
-    # the MAPPO draws no k either (its single skip length would take random numbers the lazy model does not)
-    act = mappo.policy.act_with_deployed_skip
-    mappo.policy.act_with_deployed_skip = lambda obs, masks=None, deterministic=False, skip_nothing=False: act(
-        obs, masks, deterministic, skip_nothing=True
-    )
-    th.manual_seed(0)
-    np.random.seed(0)
+    mappo = make_model(max_skip=0, env_kwargs=env_kwargs, n_envs=2, n_steps=12, batch_size=6, n_epochs=2, seed=3)
+    initial = {name: value.detach().clone() for name, value in mappo.policy.named_parameters()}
     mappo.learn(24)  # one rollout of 12 steps in each of the 2 copies
-    th.manual_seed(0)
-    np.random.seed(0)
+    lazy = long_episode_model(pretrain_fraction=0.5, seed=3)
+    assert rollout_without_skipping(lazy.n_steps, lazy.n_epochs, lazy.target_skip_ratio) == (12, 2)
+    # the lazy model starts as the MAPPO of its seed: the action head's k = 0 column is the MAPPO's only one, on
+    # every k
+    lazy_initial = dict(lazy.policy.named_parameters())
+    latent_dim = mappo.policy.action_net.in_features - 1
+    for name, value in initial.items():
+        if name == "action_net.weight":
+            for k in range(3):
+                th.testing.assert_close(lazy_initial[name][:, latent_dim + k], value[:, latent_dim], atol=0.0, rtol=0.0)
+            th.testing.assert_close(lazy_initial[name][:, :latent_dim], value[:, :latent_dim], atol=0.0, rtol=0.0)
+        elif not name.startswith("skip_net"):
+            th.testing.assert_close(lazy_initial[name], value, atol=0.0, rtol=0.0, msg=name)
+    # and its random numbers go on as the MAPPO's did (the same seed, the same draws)
     log = PhaseSwitchLog()
     lazy.learn(48, callback=log)  # 24 steps of pre-training, then the constrained phase
     assert log.parameters is not None
@@ -213,3 +209,21 @@ def test_the_pre_training_reproduces_a_mappo_of_the_same_weights_then_starts_a_f
         th.testing.assert_close(trained, value.detach(), atol=1e-6, rtol=0.0, msg=name)
     # the switch starts the optimiser afresh, as from_mappo's new model has one
     assert len(mappo.policy.optimizer.state) > 0 and log.optimizer_state_size == 0
+
+
+def test_a_model_constrained_from_the_first_step_or_without_skipping_is_set_up_as_before():
+    # only a model that pre-trains starts from the MAPPO of its seed; the others draw their own networks (the
+    # committed results of a MAPPO, and of models constrained from the first step, stay reproducible)
+    th.manual_seed(0)
+    first_step = make_model(target_skip_ratio=0.5, pretrain_fraction=0.0, seed=None)
+    th.manual_seed(0)
+    pre_training = make_model(target_skip_ratio=0.5, pretrain_fraction=0.5, seed=None)
+    weights = first_step.policy.action_net.weight
+    latent_dim = weights.shape[1] - 3
+    assert not th.allclose(weights[:, latent_dim], weights[:, latent_dim + 1])
+    th.testing.assert_close(
+        pre_training.policy.action_net.weight[:, latent_dim], pre_training.policy.action_net.weight[:, latent_dim + 1]
+    )
+    assert not th.allclose(
+        first_step.policy.mlp_extractor.policy_net[0].weight, pre_training.policy.mlp_extractor.policy_net[0].weight
+    )

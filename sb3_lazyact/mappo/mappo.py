@@ -118,6 +118,26 @@ PRE_SB3_SAVED_KEYS = ("policy_class", "init_kwargs", "policy", "optimizer", "lag
 MULTIPLIER_SETTINGS = ("target_skip_ratio", "alpha_lr", "update_interval", "kp", "kd", "per_rollout", "tolerance", "measure")
 
 
+def without_skip_initialisation(
+    policy_kwargs: dict[str, Any] | None, target_skip_ratio: float | None = None
+) -> dict[str, Any]:
+    """
+    Policy arguments without their skip head's initialisation, for a model whose skip head differs (another K or
+    target).
+
+    :param policy_kwargs: The policy arguments (not modified)
+    :param target_skip_ratio: Add the default initialisation at this target
+        (:func:`~sb3_lazyact.common.policies.default_skip_initialisation`); None: add none
+    :return: The policy arguments
+    """
+    kept = {
+        name: value
+        for name, value in (policy_kwargs or {}).items()
+        if name not in ("initial_no_skip_prob", "initial_skip_ratio")
+    }
+    return kept if target_skip_ratio is None else default_skip_initialisation(kept, target_skip_ratio)
+
+
 def check_pretrain_fraction(pretrain_fraction: Any, target_skip_ratio: float) -> float:
     """
     :param pretrain_fraction: LazyMAPPO's ``pretrain_fraction``: a float in ``[0, 1)`` or None
@@ -522,18 +542,19 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
-        critic_space = critic_observation_space(
-            self.env.actor_space, self.env.state_space, self.env.n_agents, self.use_agent_id
-        )
-        self.policy = self.policy_class(  # type: ignore[assignment]
-            self.observation_space,
-            self.action_space,
-            self.lr_schedule,
-            critic_observation_space=critic_space,
-            **self.policy_kwargs,
-        )
-        if not isinstance(self.policy, LazyMAPPOPolicy):
-            raise TypeError(f"policy must be a LazyMAPPOPolicy, got {type(self.policy).__name__}")
+        if self.max_skip > 0 and self.pretrain_fraction > 0.0:
+            # The pre-training is the MAPPO of the same seed: the networks start as that MAPPO's (its policy drawn
+            # first, from the same random state, and converted as from_mappo converts one) and the random numbers
+            # go on as after the MAPPO's setup, so the pre-training trains that MAPPO (see pretrain_fraction)
+            mappo_policy = self._make_policy(
+                composite_action_space(self.env.action_space, 0), without_skip_initialisation(self.policy_kwargs, 0.0)
+            )
+            random_state = th.get_rng_state()
+            self.policy = self._make_policy(self.action_space, self.policy_kwargs)
+            self.policy.load_mappo_weights(mappo_policy)
+            th.set_rng_state(random_state)
+        else:
+            self.policy = self._make_policy(self.action_space, self.policy_kwargs)
         self.policy = self.policy.to(self.device)
         self.policy.set_training_mode(False)
         self._build_lazy_optimizer()
@@ -545,6 +566,17 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             self.ep_info_buffer = deque(maxlen=self._stats_window_size)
             self.ep_success_buffer = deque(maxlen=self._stats_window_size)
         self._clear_env_state()
+
+    def _make_policy(self, action_space: spaces.Space, policy_kwargs: dict[str, Any]) -> LazyMAPPOPolicy:
+        critic_space = critic_observation_space(
+            self.env.actor_space, self.env.state_space, self.env.n_agents, self.use_agent_id
+        )
+        policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space, action_space, self.lr_schedule, critic_observation_space=critic_space, **policy_kwargs
+        )
+        if not isinstance(policy, LazyMAPPOPolicy):
+            raise TypeError(f"policy must be a LazyMAPPOPolicy, got {type(policy).__name__}")
+        return policy
 
     def _clear_env_state(self) -> None:
         # Per-copy state of the envs (not saved: a loaded model resets its envs at its next rollout)
@@ -659,11 +691,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         # the MAPPO is the pre-training
         arguments["pretrain_fraction"] = 0.0
         # the MAPPO's own skip initialisation (that of k = 0 only) does not carry over
-        policy_kwargs = {
-            name: value
-            for name, value in (mappo_model.policy_kwargs or {}).items()
-            if name not in ("initial_no_skip_prob", "initial_skip_ratio")
-        }
+        policy_kwargs = without_skip_initialisation(mappo_model.policy_kwargs)
         policy_kwargs.update(kwargs.pop("policy_kwargs", None) or {})
         if initial_no_skip_prob is not None:
             policy_kwargs["initial_no_skip_prob"] = initial_no_skip_prob
@@ -684,17 +712,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         if pretrained_spaces != new_spaces:
             model.env.close()
             raise ValueError(f"env mismatch: the MAPPO was trained with {pretrained_spaces}, env_fn gives {new_spaces}")
-        source, target = mappo_model.policy, model.policy
-        with th.no_grad():
-            for name in ("features_extractor", "critic_features_extractor", "mlp_extractor", "value_net", "cost_value_net"):
-                getattr(target, name).load_state_dict(getattr(source, name).state_dict())
-            latent_dim = source.action_net.in_features - 1
-            target_net = target.action_net
-            target_net.weight[:, :latent_dim] = source.action_net.weight[:, :latent_dim]
-            target_net.weight[:, latent_dim:] = source.action_net.weight[:, latent_dim:]  # broadcast the k = 0 column
-            target_net.bias.copy_(source.action_net.bias)
-            if source.log_std is not None and target.log_std is not None:
-                target.log_std.copy_(source.log_std)
+        model.policy.load_mappo_weights(mappo_model.policy)
         model.value_normalizer.mean = np.copy(mappo_model.value_normalizer.mean)
         model.value_normalizer.var = np.copy(mappo_model.value_normalizer.var)
         model.value_normalizer.count = mappo_model.value_normalizer.count

@@ -6,6 +6,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
@@ -196,6 +197,29 @@ class LazyMAPPOPolicy(LazyActorCriticPolicy):
         if self.ortho_init:
             self.critic_features_extractor.apply(partial(self.init_weights, gain=np.sqrt(2)))
 
+    def load_mappo_weights(self, mappo_policy: "LazyMAPPOPolicy") -> None:
+        """
+        Take the weights of a policy without skipping (``max_skip=0``, a MAPPO's), so that this one acts as it did
+        whatever k it chooses: the actor's and the critic's features extractors and MLPs and the reward and cost
+        value heads are copied, and the action head with its weight on ``onehot(k = 0)`` copied to every k. The skip
+        head keeps its own weights.
+
+        :param mappo_policy: The policy to take the weights of
+        """
+        if mappo_policy.max_skip != 0:
+            raise ValueError(
+                f"mappo_policy must be a policy without skipping (max_skip=0), got max_skip={mappo_policy.max_skip}"
+            )
+        with th.no_grad():
+            for name in ("features_extractor", "critic_features_extractor", "mlp_extractor", "value_net", "cost_value_net"):
+                getattr(self, name).load_state_dict(getattr(mappo_policy, name).state_dict())
+            latent_dim = mappo_policy.action_net.in_features - 1
+            self.action_net.weight[:, :latent_dim] = mappo_policy.action_net.weight[:, :latent_dim]
+            self.action_net.weight[:, latent_dim:] = mappo_policy.action_net.weight[:, latent_dim:]  # broadcast k = 0
+            self.action_net.bias.copy_(mappo_policy.action_net.bias)
+            if mappo_policy.log_std is not None and self.log_std is not None:
+                self.log_std.copy_(mappo_policy.log_std)
+
     # ------------------------------------------------------------------ actor
     def distribution(self, observations: th.Tensor, masks: Any = None) -> SkipActionDistribution:
         """
@@ -227,13 +251,22 @@ class LazyMAPPOPolicy(LazyActorCriticPolicy):
         ``alpha_measure="deployed"``).
 
         :param skip_nothing: Take ``k = 0`` at every row instead of choosing k, and the action given it (the
-            unconstrained pre-training of :class:`sb3_lazyact.LazyMAPPO`)
+            unconstrained pre-training of :class:`sb3_lazyact.LazyMAPPO`). k then comes from the skip factor of a
+            ``max_skip=0`` policy, the one-category distribution of ``k = 0`` (log-probability 0), drawn as that
+            policy draws it, so that the pre-training takes the random numbers of the MAPPO it reproduces
         :return: The outputs of :meth:`act` and the deployed skip lengths (int64, shape ``(batch,)``)
         """
         distribution = self.distribution(observations, masks)
-        skips = th.zeros(len(observations), dtype=th.long, device=observations.device) if skip_nothing else None
-        actions = distribution.get_actions(deterministic=deterministic, skips=skips)
-        skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
+        if skip_nothing:
+            no_skip = CategoricalDistribution(1).proba_distribution(
+                action_logits=th.zeros(len(observations), 1, device=observations.device)
+            )
+            skips = no_skip.get_actions(deterministic=deterministic)
+            actions = distribution.get_actions(deterministic=deterministic, skips=skips)
+            skip_log_prob, action_log_prob = no_skip.log_prob(skips), distribution.factored_log_prob(actions)[1]
+        else:
+            actions = distribution.get_actions(deterministic=deterministic)
+            skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
         deployed_skips = deterministic_skip_length(distribution.skip_distribution.distribution.logits, self.deterministic_skip)
         return actions, skip_log_prob, action_log_prob, deployed_skips
 
