@@ -206,7 +206,7 @@ def test_the_pre_training_is_the_mappo_of_the_same_seed_then_starts_a_fresh_opti
         trained = log.parameters[name]
         if name == "action_net.weight":
             trained = trained[:, : value.shape[1]]
-        th.testing.assert_close(trained, value.detach(), atol=1e-6, rtol=0.0, msg=name)
+        th.testing.assert_close(trained, value.detach(), atol=0.0, rtol=0.0, msg=name)  # to the last bit
     # the switch starts the optimiser afresh, as from_mappo's new model has one
     assert len(mappo.policy.optimizer.state) > 0 and log.optimizer_state_size == 0
 

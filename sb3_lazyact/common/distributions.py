@@ -139,6 +139,7 @@ class SkipActionDistribution:
         self.noise_distribution = noise_distribution
         self.skip_distribution = CategoricalDistribution(max_skip + 1)
         self.latent_pi: th.Tensor | None = None
+        self.skipping_off = False
 
     def proba_distribution(self, skip_logits: th.Tensor, latent_pi: th.Tensor) -> "SkipActionDistribution":
         """
@@ -150,6 +151,24 @@ class SkipActionDistribution:
         """
         self.skip_distribution.proba_distribution(action_logits=skip_logits)
         self.latent_pi = latent_pi
+        return self
+
+    def without_skipping(self) -> "SkipActionDistribution":
+        """
+        Restrict the distribution to ``k = 0`` as the policy without skipping (``max_skip=0``) that has this one's
+        weights computes it: ``pi_k`` becomes that policy's one-category distribution of ``k = 0``
+        (log-probability 0, entropy 0, drawn as that policy draws it) and the action head takes
+        ``[latent, onehot(0)]`` through its latent and ``k = 0`` weights alone, in that policy's shapes and so to
+        the same floats (LazyMAPPO's pre-training, the MAPPO of the same seed to the last bit).
+
+        :return: self
+        """
+        assert self.latent_pi is not None, "call proba_distribution() first"
+        self.skipping_off = True
+        self.skip_distribution = CategoricalDistribution(1)
+        self.skip_distribution.proba_distribution(
+            action_logits=th.zeros(len(self.latent_pi), 1, dtype=self.latent_pi.dtype, device=self.latent_pi.device)
+        )
         return self
 
     def action_distribution(self, skips: th.Tensor) -> Distribution:
@@ -177,10 +196,18 @@ class SkipActionDistribution:
         :return: Logits (discrete inner action) or means (``Box``)
         """
         assert self.latent_pi is not None, "call proba_distribution() first"
-        if self.condition_on_skip:
-            one_hot = nn.functional.one_hot(skips.long(), self.max_skip + 1).to(self.latent_pi.dtype)
-            return self.action_net(th.cat([self.latent_pi, one_hot], dim=1))
-        return self.action_net(self.latent_pi)
+        if not self.condition_on_skip:
+            return self.action_net(self.latent_pi)
+        if self.skipping_off:
+            # the latent and k = 0 weights alone (see without_skipping), as a contiguous copy: the gradient of a
+            # strided view of the weight is summed in another order, and the floats would differ from that policy's
+            one_hot = nn.functional.one_hot(skips.long(), 1).to(self.latent_pi.dtype)
+            width = self.latent_pi.shape[1] + 1
+            return nn.functional.linear(
+                th.cat([self.latent_pi, one_hot], dim=1), self.action_net.weight[:, :width].contiguous(), self.action_net.bias
+            )
+        one_hot = nn.functional.one_hot(skips.long(), self.max_skip + 1).to(self.latent_pi.dtype)
+        return self.action_net(th.cat([self.latent_pi, one_hot], dim=1))
 
     def split(self, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """

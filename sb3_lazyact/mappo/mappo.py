@@ -276,27 +276,32 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target).
     ``max_skip=0`` is plain MAPPO with the same code.
 
-    Pre-training: training is the paper's two phases, unconstrained pre-training then constrained fine-tuning, in
-    one model. The first ``pretrain_fraction`` of the first ``learn()`` call's budget (half of it by default, at a
-    target above 0) is MAPPO with the same code: every decision takes ``k = 0``, the skip factor gets no gradient
-    (its head keeps its start, the maximum-entropy ``pi_k`` at the target), alpha is held and measures nothing,
-    the decisions cost what a MAPPO's do (those of target 0, which the cost critic learns as a MAPPO's does), and
-    the rollouts and epochs are those of the MAPPO the lazy settings convert from
-    (:func:`sb3_lazyact.common.semi_mdp.rollout_without_skipping`: ``n_steps / (1 - eps)`` decisions and
-    ``n_epochs * (1 - eps)`` epochs, 100 and 5 for 60 and 8 at eps 0.4). Given a MAPPO's weights and random
-    numbers it ends with that MAPPO's weights (tested). At its end the model is turned into what
-    :meth:`from_mappo` makes of a MAPPO: the action head's ``k = 0`` column is copied to every k and the
-    optimiser's state starts afresh; then the constrained phase starts (the multiplier's counters at that point,
-    see :meth:`sb3_lazyact.LagrangianCallback.start_at`). Measured on simple_spread at eps 0.4 and an equal
-    primitive budget, against MAPPO: N=3 over eleven seeds, skipping from the first step (``pretrain_fraction=0``)
-    -4.4 %, the pre-training -0.7 %, a MAPPO fine-tuned by :meth:`from_mappo` +0.9 % (standard errors 2.5, 3.6 and
-    1.3 %); N=5 over four seeds +0.6 %, +0.6 % and -1.0 %
-    (``benchmarks/results/mappo_spread{3,5}_eps04_pretrain_pooled.md``): the pre-training's mean is the nearest to
-    MAPPO's on N=3, but no two of the three differ by two standard errors. The count is in primitive steps and is
-    saved with the model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later
-    ``learn()`` does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop)
-    pre-trains a fraction of the first chunk only: train in one call with SB3 callbacks for checkpoints and curves,
-    or pre-train a MAPPO (``max_skip=0``) yourself and fine-tune it with :meth:`from_mappo`.
+    Pre-training: training is the paper's two phases, unconstrained pre-training then constrained fine-tuning, in one
+    model. The first ``pretrain_fraction`` of the first ``learn()`` call's budget (half of it by default, at a target
+    above 0) is MAPPO with the same code: every decision takes ``k = 0``, the skip factor gets no gradient (its head
+    keeps its start, the maximum-entropy ``pi_k`` at the target), alpha is held and measures nothing, the decisions
+    cost what a MAPPO's do (those of target 0, which the cost critic learns as a MAPPO's does), and the rollouts and
+    epochs are those of the MAPPO the lazy settings convert from
+    (:func:`sb3_lazyact.common.semi_mdp.rollout_without_skipping`: ``n_steps / (1 - eps)`` decisions and ``n_epochs *
+    (1 - eps)`` epochs, 100 and 5 for 60 and 8 at eps 0.4). It is the MAPPO of the same seed and settings: the
+    networks start as those that ``LazyMAPPO(max_skip=0, seed=seed)`` draws (converted as :meth:`from_mappo` converts
+    a MAPPO's), and the policy acts and is trained as the policy without skipping that has its weights
+    (:meth:`~sb3_lazyact.common.distributions.SkipActionDistribution.without_skipping`: k from that policy's
+    one-category skip factor, the action from the latent and ``k = 0`` weights in that policy's shapes), so the random
+    numbers and the floats are the MAPPO's: at the switch the weights are that MAPPO's to the last bit (tested), and a
+    run from scratch and a MAPPO of the same seed differ by the constrained phase alone. At its end the model is
+    turned into what :meth:`from_mappo` makes of a MAPPO: the action head's ``k = 0`` column is copied to every k and
+    the optimiser's state starts afresh; then the constrained phase starts (the multiplier's counters at that point,
+    see :meth:`sb3_lazyact.LagrangianCallback.start_at`). Measured on simple_spread at eps 0.4 and an equal primitive
+    budget, against MAPPO: N=3 over eleven seeds, skipping from the first step (``pretrain_fraction=0``) -4.4 %, the
+    pre-training -0.7 %, a MAPPO fine-tuned by :meth:`from_mappo` +0.9 % (standard errors 2.5, 3.6 and 1.3 %); N=5
+    over four seeds +0.6 %, +0.6 % and -1.0 % (``benchmarks/results/mappo_spread{3,5}_eps04_pretrain_pooled.md``): the
+    pre-training's mean is the nearest to MAPPO's on N=3, but no two of the three differ by two standard errors. The
+    count is in primitive steps and is saved with the model, so ``learn(reset_num_timesteps=False)`` and a loaded
+    model go on where it stopped; a later ``learn()`` does not pre-train again. Training in chunks (``learn(chunk,
+    reset_num_timesteps=False)`` in a loop) pre-trains a fraction of the first chunk only: train in one call with SB3
+    callbacks for checkpoints and curves, or pre-train a MAPPO (``max_skip=0``) yourself and fine-tune it with
+    :meth:`from_mappo`.
 
     Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
     (:class:`sb3_lazyact.mappo.vec_env.ParallelEnvPool`) or, with ``num_workers``, in worker processes
@@ -1111,11 +1116,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         losses = LossLog()
         for _ in range(n_epochs):
             for batch in buffer.get(self.batch_size, value_scale):
+                # in the pre-training the policy without skipping: the skip factor's terms are 0, without gradient
                 skip_log_prob, action_log_prob, skip_entropy, action_entropy = self.policy.evaluate_actions(
-                    batch.observations, batch.actions, batch.masks
+                    batch.observations, batch.actions, batch.masks, skip_nothing=pretraining
                 )
-                if pretraining:  # the skip factor's terms stay out of the gradient
-                    skip_log_prob, skip_entropy = batch.old_skip_log_prob, skip_entropy.detach()
                 values, cost_values = self.policy.values(batch.critic_observations)
                 lazy_loss = lazy_ppo_loss(
                     batch,

@@ -6,7 +6,6 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
@@ -250,23 +249,17 @@ class LazyMAPPOPolicy(LazyActorCriticPolicy):
         rule) would take at each state, from the same forward pass (what the multiplier measures with
         ``alpha_measure="deployed"``).
 
-        :param skip_nothing: Take ``k = 0`` at every row instead of choosing k, and the action given it (the
-            unconstrained pre-training of :class:`sb3_lazyact.LazyMAPPO`). k then comes from the skip factor of a
-            ``max_skip=0`` policy, the one-category distribution of ``k = 0`` (log-probability 0), drawn as that
-            policy draws it, so that the pre-training takes the random numbers of the MAPPO it reproduces
+        :param skip_nothing: Take ``k = 0`` at every row instead of choosing k, and the action given it, as the
+            policy without skipping that has these weights does
+            (:meth:`~sb3_lazyact.common.distributions.SkipActionDistribution.without_skipping`: the unconstrained
+            pre-training of :class:`sb3_lazyact.LazyMAPPO`, the MAPPO of its seed to the last bit)
         :return: The outputs of :meth:`act` and the deployed skip lengths (int64, shape ``(batch,)``)
         """
         distribution = self.distribution(observations, masks)
         if skip_nothing:
-            no_skip = CategoricalDistribution(1).proba_distribution(
-                action_logits=th.zeros(len(observations), 1, device=observations.device)
-            )
-            skips = no_skip.get_actions(deterministic=deterministic)
-            actions = distribution.get_actions(deterministic=deterministic, skips=skips)
-            skip_log_prob, action_log_prob = no_skip.log_prob(skips), distribution.factored_log_prob(actions)[1]
-        else:
-            actions = distribution.get_actions(deterministic=deterministic)
-            skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
+            distribution.without_skipping()
+        actions = distribution.get_actions(deterministic=deterministic)
+        skip_log_prob, action_log_prob = distribution.factored_log_prob(actions)
         deployed_skips = deterministic_skip_length(distribution.skip_distribution.distribution.logits, self.deterministic_skip)
         return actions, skip_log_prob, action_log_prob, deployed_skips
 
@@ -295,16 +288,21 @@ class LazyMAPPOPolicy(LazyActorCriticPolicy):
         return self.distribution(observations, masks).get_actions(deterministic=deterministic)
 
     def evaluate_actions(  # type: ignore[override]
-        self, obs: PyTorchObs, actions: th.Tensor, action_masks: Any = None
+        self, obs: PyTorchObs, actions: th.Tensor, action_masks: Any = None, skip_nothing: bool = False
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """
         :param obs: Agent observations
         :param actions: Flat actions ``[k, *a]``
         :param action_masks: The masks the actions were chosen under, or None
+        :param skip_nothing: Evaluate them as the policy without skipping that has these weights (the actions of
+            :meth:`act_with_deployed_skip` with ``skip_nothing=True``): ``log pi_k`` and the skip entropy are 0
         :return: ``log pi_k``, ``log pi_a``, skip entropy and action entropy (at the given k); the critic's values
             come from :meth:`values`
         """
-        return self.distribution(obs, action_masks).log_prob_and_entropy(actions)
+        distribution = self.distribution(obs, action_masks)
+        if skip_nothing:
+            distribution.without_skipping()
+        return distribution.log_prob_and_entropy(actions)
 
     # ------------------------------------------------------------------ critic
     def critic_latent(self, critic_observations: dict[str, th.Tensor]) -> th.Tensor:
