@@ -293,15 +293,15 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     turned into what :meth:`from_mappo` makes of a MAPPO: the action head's ``k = 0`` column is copied to every k and
     the optimiser's state starts afresh; then the constrained phase starts (the multiplier's counters at that point,
     see :meth:`sb3_lazyact.LagrangianCallback.start_at`). Measured on simple_spread at eps 0.4 and an equal primitive
-    budget, against MAPPO: N=3 over eleven seeds, skipping from the first step (``pretrain_fraction=0``) -4.4 %, the
-    pre-training -0.7 %, a MAPPO fine-tuned by :meth:`from_mappo` +0.9 % (standard errors 2.5, 3.6 and 1.3 %); N=5
-    over four seeds +0.6 %, +0.6 % and -1.0 % (``benchmarks/results/mappo_spread{3,5}_eps04_pretrain_pooled.md``): the
-    pre-training's mean is the nearest to MAPPO's on N=3, but no two of the three differ by two standard errors. The
-    count is in primitive steps and is saved with the model, so ``learn(reset_num_timesteps=False)`` and a loaded
-    model go on where it stopped; a later ``learn()`` does not pre-train again. Training in chunks (``learn(chunk,
-    reset_num_timesteps=False)`` in a loop) pre-trains a fraction of the first chunk only: train in one call with SB3
-    callbacks for checkpoints and curves, or pre-train a MAPPO (``max_skip=0``) yourself and fine-tune it with
-    :meth:`from_mappo`.
+    budget, against MAPPO of the same seeds: N=3 over eleven seeds, from scratch with this pre-training -0.7 %
+    (standard error 1.1 %, the per-seed differences' standard deviation 2.0 returns; before the pairing 6.6), a MAPPO
+    fine-tuned by :meth:`from_mappo` +0.9 % (1.3 %), skipping from the first step (``pretrain_fraction=0``) -4.4 %
+    (2.5 %); N=5 over four seeds -2.9 % (2.3 %), -1.0 % (1.7 %) and +0.6 % (3.8 %)
+    (``benchmarks/results/mappo_spread{3,5}_eps04_paired_pooled.md``). The count is in primitive steps and is saved
+    with the model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later
+    ``learn()`` does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop)
+    pre-trains a fraction of the first chunk only: train in one call with SB3 callbacks for checkpoints and curves, or
+    pre-train a MAPPO (``max_skip=0``) yourself and fine-tune it with :meth:`from_mappo`.
 
     Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
     (:class:`sb3_lazyact.mappo.vec_env.ParallelEnvPool`) or, with ``num_workers``, in worker processes
