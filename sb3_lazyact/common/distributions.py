@@ -235,18 +235,16 @@ class SkipActionDistribution:
         inner = inner_actions.reshape(len(skips), -1)
         return th.cat([skips.reshape(-1, 1).to(inner.dtype), inner], dim=1)
 
-    def get_actions(self, deterministic: bool = False, skips: th.Tensor | None = None) -> th.Tensor:
+    def get_actions(self, deterministic: bool = False) -> th.Tensor:
         """
         Sample (or take the mode of) k, then a given k.
 
         :param deterministic: Mode instead of sampling
-        :param skips: Take these skip lengths (shape ``(batch,)``, integer) instead of choosing them, e.g. ``k = 0``
-            in LazyMAPPO's unconstrained pre-training; the action is then chosen given them
         :return: Flat actions
         """
-        if skips is None and deterministic and self.deterministic_skip != "mode":
+        if deterministic and self.deterministic_skip != "mode":
             skips = deterministic_skip_length(self.skip_distribution.distribution.logits, self.deterministic_skip)
-        elif skips is None:
+        else:
             skips = self.skip_distribution.get_actions(deterministic=deterministic)
         inner = self.action_distribution(skips).get_actions(deterministic=deterministic)
         return self.join(skips, inner)

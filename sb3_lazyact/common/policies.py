@@ -95,6 +95,10 @@ def check_sde_action(use_sde: bool, inner_action_space: spaces.Space) -> None:
 UNCONSTRAINED_NO_SKIP_PROB = 0.99
 
 
+# The policy arguments that set the skip head's start (default_skip_initialisation)
+SKIP_INITIALISATION_KEYS = ("initial_no_skip_prob", "initial_skip_ratio")
+
+
 def default_skip_initialisation(policy_kwargs: dict[str, Any] | None, target_skip_ratio: float) -> dict[str, Any]:
     """
     The skip head's default starting point, unless ``policy_kwargs`` has an ``initial_no_skip_prob`` or an
@@ -110,7 +114,7 @@ def default_skip_initialisation(policy_kwargs: dict[str, Any] | None, target_ski
     :return: The policy arguments with the default added
     """
     policy_kwargs = dict(policy_kwargs or {})
-    if "initial_no_skip_prob" not in policy_kwargs and "initial_skip_ratio" not in policy_kwargs:
+    if not any(key in policy_kwargs for key in SKIP_INITIALISATION_KEYS):
         if target_skip_ratio > 0.0:
             policy_kwargs["initial_skip_ratio"] = float(target_skip_ratio)
         else:

@@ -30,7 +30,7 @@ from sb3_lazyact.common.lagrangian import (
 )
 from sb3_lazyact.common.losses import LAGRANGIAN_SCALES, LossLog, lazy_ppo_loss
 from sb3_lazyact.common.masks import is_action_allowed
-from sb3_lazyact.common.policies import default_skip_initialisation
+from sb3_lazyact.common.policies import SKIP_INITIALISATION_KEYS, default_skip_initialisation
 from sb3_lazyact.common.semi_mdp import (
     bootstrap_truncation,
     decision_cost,
@@ -130,11 +130,7 @@ def without_skip_initialisation(
         (:func:`~sb3_lazyact.common.policies.default_skip_initialisation`); None: add none
     :return: The policy arguments
     """
-    kept = {
-        name: value
-        for name, value in (policy_kwargs or {}).items()
-        if name not in ("initial_no_skip_prob", "initial_skip_ratio")
-    }
+    kept = {name: value for name, value in (policy_kwargs or {}).items() if name not in SKIP_INITIALISATION_KEYS}
     return kept if target_skip_ratio is None else default_skip_initialisation(kept, target_skip_ratio)
 
 
