@@ -12,6 +12,8 @@ Per lazy model and target, over the seeds that have both it and a MAPPO row: the
 ``(lazy - MAPPO) / |MAPPO|`` (the benchmark's 'vs MAPPO'), the standard deviation of the per-seed differences, the
 standard error of their mean (``std / sqrt(n)``, ddof 1) in returns and in percent of MAPPO's return, the interval of
 two standard errors, and whether every seed's deterministic skip ratio is in the band ``[eps - 0.03, eps + 0.10]``.
+``--models`` pools only the lazy models it names (the MAPPO rows always), e.g. the fine-tuned rows of results whose
+rows from scratch were trained under different defaults.
 
     python -m benchmarks.pool_mappo_runs benchmarks/results/mappo_spread3_epochs.json \\
         benchmarks/results/mappo_spread3_epochs_scratch.json benchmarks/results/mappo_spread3_epochs_seeds5to10.json \\
@@ -35,11 +37,15 @@ from benchmarks.constraint_defaults import BAND_ABOVE, BAND_BELOW  # the deploye
 SETTINGS = ("agents", "timesteps", "set", "det_episodes", "skip_entropy_anneal")
 
 
-def pool_rows(raws: dict[str, dict[str, Any]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def pool_rows(raws: dict[str, dict[str, Any]], models: list[str] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """
     :param raws: Per file name, a ``benchmarks.mappo_benchmark`` JSON
+    :param models: The lazy models to pool (e.g. ``["LazyMAPPO fine-tuned"]``), the MAPPO rows always; None: all.
+        The rows of the others are left out before any comparison, so results that hold different rows of a model
+        left out (one trained under an earlier default) still pool
     :return: The union of their rows (one per model, target and seed) and their shared settings
-    :raises ValueError: two results differ in a setting, or hold different rows for the same model, target and seed
+    :raises ValueError: two results differ in a setting, or hold different rows for the same model, target and seed;
+        a model named in ``models`` has no row in any result
     """
     from benchmarks.mappo_benchmark import result_arguments
 
@@ -57,6 +63,8 @@ def pool_rows(raws: dict[str, dict[str, Any]]) -> tuple[list[dict[str, Any]], di
                 flag = "--" + key.replace("_", "-")
                 raise ValueError(f"{name}: its {flag} is {these[key]!r}, {first_name}'s is {settings[key]!r}")
         for row in raw["rows"]:
+            if models is not None and row["model"] != "MAPPO" and row["model"] not in models:
+                continue
             key = (row["model"], float(row["target"]), int(row["seed"]))
             if key in pooled:
                 earlier = pooled[key]
@@ -70,6 +78,10 @@ def pool_rows(raws: dict[str, dict[str, Any]]) -> tuple[list[dict[str, Any]], di
             origin[key] = name
     if settings is None:
         raise ValueError("no result given")
+    absent = sorted(set(models or []) - {model for model, _, _ in pooled})
+    if absent:
+        found = sorted({row["model"] for raw in raws.values() for row in raw["rows"]} - {"MAPPO"})
+        raise ValueError(f"--models: no row of {absent} in the results given; their lazy models are {found}")
     rows = [pooled[key] for key in sorted(pooled, key=lambda key: (key[0] != "MAPPO", key[0], key[1], key[2]))]
     return rows, settings
 
@@ -157,9 +169,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("results", type=Path, nargs="+", help="benchmarks.mappo_benchmark JSON files of one setting")
     parser.add_argument("--name", required=True, help="base name of the result files")
+    parser.add_argument(
+        "--models",
+        nargs="+",
+        default=None,
+        help="pool only these lazy models (e.g. 'LazyMAPPO fine-tuned'; the MAPPO rows always; default: all)",
+    )
     args = parser.parse_args()
     raws = {str(path): json.loads(path.read_text()) for path in args.results}
-    rows, settings = pool_rows(raws)
+    rows, settings = pool_rows(raws, args.models)
     records = paired_differences(rows)
     text = markdown(rows, records, settings, [path.name for path in args.results])
     print(text)

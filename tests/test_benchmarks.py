@@ -343,3 +343,23 @@ def test_pooled_mappo_runs_pair_each_lazy_seed_with_its_mappo_and_refuse_mismatc
         pool_rows({"first": first, "other": other_budget})
     with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[1\]"):
         paired_differences([row for row in rows if (row["model"], row["seed"]) != ("MAPPO", 1)])
+
+
+def test_pooling_only_the_named_lazy_models_leaves_out_the_rows_of_the_others_before_comparing_them():
+    from benchmarks.pool_mappo_runs import pool_rows
+
+    command = "python -m benchmarks.mappo_benchmark --agents 5 --seeds {} --targets 0.4 --timesteps 250000"
+    old = mappo_json(command.format("0 1"), [-56.0, -60.0])
+    new = mappo_json(command.format("0 1"), [-56.0, -60.0])
+    for raw, value in ((old, -70.0), (new, -50.0)):  # the same seeds from scratch under two defaults
+        raw["rows"] += [
+            dict(model="LazyMAPPO scratch", target=0.4, seed=seed, det_return=value, det_skip_ratio=0.45) for seed in (0, 1)
+        ]
+    with pytest.raises(ValueError, match="different LazyMAPPO scratch rows"):
+        pool_rows({"old": old, "new": new})
+    rows, _ = pool_rows({"old": old, "new": new}, ["LazyMAPPO fine-tuned"])
+    assert sorted({row["model"] for row in rows}) == ["LazyMAPPO fine-tuned", "MAPPO"] and len(rows) == 4
+    scratch, _ = pool_rows({"new": new}, ["LazyMAPPO scratch"])
+    assert [row["det_return"] for row in scratch if row["model"] != "MAPPO"] == [-50.0, -50.0]
+    with pytest.raises(ValueError, match=r"--models: no row of \['LazyMAPPO Scratch'\].*'LazyMAPPO fine-tuned'"):
+        pool_rows({"new": new}, ["LazyMAPPO Scratch"])
