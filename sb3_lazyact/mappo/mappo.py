@@ -292,8 +292,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     budget, against MAPPO of the same seeds: N=3 over eleven seeds, from scratch with this pre-training -0.7 %
     (standard error 1.1 %, the per-seed differences' standard deviation 2.0 returns; before the pairing 6.6), a MAPPO
     fine-tuned by :meth:`from_mappo` +0.9 % (1.3 %), skipping from the first step (``pretrain_fraction=0``) -4.4 %
-    (2.5 %); N=5 over four seeds -2.9 % (2.3 %), -1.0 % (1.7 %) and +0.6 % (3.8 %)
-    (``benchmarks/results/mappo_spread{3,5}_eps04_paired_pooled.md``). The count is in primitive steps and is saved
+    (2.5 %); N=5 over fourteen seeds from scratch -0.7 % (1.4 %) and fine-tuned -0.6 % (1.5 %), skipping from the
+    first step +0.6 % (3.8 %, four seeds) (``benchmarks/results/mappo_spread{3,5}_eps04_paired_pooled.md``,
+    ``mappo_spread5_eps04_finetuned_pooled.md``). The count is in primitive steps and is saved
     with the model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later
     ``learn()`` does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop)
     pre-trains a fraction of the first chunk only: train in one call with SB3 callbacks for checkpoints and curves, or
