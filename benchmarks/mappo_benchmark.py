@@ -23,9 +23,11 @@ against primitive steps) are logged every ``--curve-every`` steps and plotted; t
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
 torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives
 the lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01;
-LazyMAPPO's is 0). ``--scratch-only --mappo-rows RESULT.json`` trains the rows from scratch alone and takes the MAPPO rows
-and curves of the same seeds from an earlier result of the same agents and budget (the MAPPO is deterministic: its
-rows reproduce to the last digit from run to run).
+LazyMAPPO's is 0). ``--mappo-rows RESULT.json [...]`` takes the MAPPO rows and curves of the seeds from earlier results
+of the same agents and budget (the MAPPO is deterministic: its rows reproduce to the last digit from run to run):
+with ``--scratch-only`` no MAPPO is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows'
+snapshot, and its curve there must equal the earlier one point for point (else the run stops: the MAPPO's code path
+changed, and the earlier rows are not this code's).
 
     python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --targets 0.2 0.4 --timesteps 400000 --jobs 3
     python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --targets 0.2 0.4 --timesteps 250000 --jobs 2
@@ -183,6 +185,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         print(f"seed {seed} {name} target {target}: {row}", flush=True)
 
     fine_tune = not job.get("scratch_only", False)
+    mappo_curve: list[dict[str, float]] = []
     if fine_tune:
         start = time.perf_counter()
         mappo = LazyMAPPO("MlpPolicy", env_fn, max_skip=0, seed=seed, **kwargs)
@@ -191,8 +194,9 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         snapshot_dir = tempfile.TemporaryDirectory()
         snapshot = Path(snapshot_dir.name) / "mappo.pt"
         mappo.save(str(snapshot))
-        mappo_curve += train_with_curve(mappo, timesteps - timesteps // 2, curve_every)
-        finish("MAPPO", 0.0, mappo, mappo_curve, time.perf_counter() - start)
+        if not job.get("mappo_from_rows", False):  # else its row is an earlier run's (see --mappo-rows)
+            mappo_curve += train_with_curve(mappo, timesteps - timesteps // 2, curve_every)
+            finish("MAPPO", 0.0, mappo, mappo_curve, time.perf_counter() - start)
     grid = None
     for target in job["targets"]:
         if job.get("scratch", True):
@@ -227,7 +231,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
             grid = result["decision_grids"][0]
     if fine_tune:
         snapshot_dir.cleanup()
-    return dict(rows=rows, curves=curves, grid=None if grid is None else grid.tolist())
+    return dict(rows=rows, curves=curves, grid=None if grid is None else grid.tolist(), mappo_curve=mappo_curve)
 
 
 def plot_curves(curves: dict[str, list[list[dict[str, float]]]], path: Any, title: str) -> None:
@@ -292,10 +296,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--mappo-rows",
         type=Path,
+        nargs="+",
         default=None,
         metavar="RESULT.json",
-        help="with --scratch-only: an earlier result of this benchmark (same --agents, --timesteps and --set) that "
-        "holds the MAPPO rows and curves of every seed",
+        help="earlier results of this benchmark (same --agents, --timesteps and --set) that hold the MAPPO rows and "
+        "curves of every seed between them; without --scratch-only the MAPPO trains to B/2 only (the fine-tuned "
+        "rows' start), and its curve there is checked against theirs",
     )
     return parser
 
@@ -309,36 +315,69 @@ def result_arguments(raw: dict[str, Any]) -> argparse.Namespace:
     return build_parser().parse_args(words[words.index("benchmarks.mappo_benchmark") + 1 :])
 
 
-def earlier_mappo_rows(path: Path, args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[list[dict[str, float]]]]:
+def earlier_mappo_rows(
+    paths: list[Path], args: argparse.Namespace
+) -> tuple[list[dict[str, Any]], list[list[dict[str, float]]]]:
     """
-    The MAPPO rows and curves of ``args.seeds`` from an earlier result of this benchmark.
+    The MAPPO rows and curves of ``args.seeds`` from earlier results of this benchmark.
 
-    :param path: The earlier result's JSON
+    :param paths: The earlier results' JSONs
     :param args: This run's command line
     :return: The MAPPO rows and their curves, in the order of ``args.seeds``
-    :raises ValueError: the earlier run has other agents, budget, overrides or evaluation episodes, or lacks a seed
+    :raises ValueError: an earlier run has other agents, budget, overrides or evaluation episodes, two of them
+        hold different MAPPO rows of one seed, or none holds a seed
     """
-    raw = json.loads(path.read_text())
-    earlier = result_arguments(raw)
-    for key in ("agents", "timesteps", "curve_every", "set", "det_episodes"):
-        if getattr(earlier, key) != getattr(args, key):
-            flag = "--" + key.replace("_", "-")
-            raise ValueError(f"--mappo-rows {path}: its {flag} is {getattr(earlier, key)!r}, here {getattr(args, key)!r}")
-    mappo_rows = {row["seed"]: row for row in raw["rows"] if row["model"] == "MAPPO"}
+    mappo_rows: dict[int, dict[str, Any]] = {}
+    curves: dict[int, list[dict[str, float]]] = {}
+    for path in paths:
+        raw = json.loads(path.read_text())
+        earlier = result_arguments(raw)
+        for key in ("agents", "timesteps", "curve_every", "set", "det_episodes"):
+            if getattr(earlier, key) != getattr(args, key):
+                flag = "--" + key.replace("_", "-")
+                raise ValueError(f"--mappo-rows {path}: its {flag} is {getattr(earlier, key)!r}, here {getattr(args, key)!r}")
+        file_curves = dict(zip(earlier.seeds, raw["curves"]["MAPPO 0.0"], strict=True))
+        for row in raw["rows"]:
+            if row["model"] != "MAPPO":
+                continue
+            seed = row["seed"]
+            if seed in mappo_rows and mappo_rows[seed] != row:
+                raise ValueError(f"--mappo-rows: two files hold different MAPPO rows of seed {seed} ({path} is one)")
+            mappo_rows[seed], curves[seed] = row, file_curves[seed]
     missing = [seed for seed in args.seeds if seed not in mappo_rows]
     if missing:
-        raise ValueError(f"--mappo-rows {path} has no MAPPO row for seeds {missing} (it ran seeds {earlier.seeds})")
-    curves = dict(zip(earlier.seeds, raw["curves"]["MAPPO 0.0"], strict=True))
+        names = ", ".join(str(path) for path in paths)
+        raise ValueError(f"--mappo-rows {names}: no MAPPO row for seeds {missing} (they hold {sorted(mappo_rows)})")
     return [mappo_rows[seed] for seed in args.seeds], [curves[seed] for seed in args.seeds]
+
+
+def check_mappo_prefix(
+    seeds: list[int], half_curves: list[list[dict[str, float]]], curves: list[list[dict[str, float]]]
+) -> None:
+    """
+    Check that the MAPPO trained here to B/2 retraced the earlier MAPPO whose rows this run takes (``--mappo-rows``).
+
+    :param seeds: The seeds, in the order of the curves
+    :param half_curves: Per seed, the curve of the MAPPO trained here to B/2
+    :param curves: Per seed, the earlier MAPPO's whole curve
+    :raises ValueError: naming the first seed whose curve differs from the earlier one's first points
+    """
+    for seed, half, whole in zip(seeds, half_curves, curves, strict=True):
+        if whole[: len(half)] != half:
+            raise ValueError(
+                f"seed {seed}: the MAPPO trained here to B/2 differs from the one in --mappo-rows (first points "
+                f"{half[:1]} against {whole[:1]}): the MAPPO's code path changed, so the earlier rows are not this "
+                "code's; run without --mappo-rows"
+            )
 
 
 def main() -> None:
     args = build_parser().parse_args()
-    if args.scratch_only != (args.mappo_rows is not None):
-        raise SystemExit("--scratch-only and --mappo-rows go together (the MAPPO rows come from the earlier result)")
+    if args.scratch_only and args.mappo_rows is None:
+        raise SystemExit("--scratch-only needs --mappo-rows (the MAPPO rows come from the earlier result)")
     if args.scratch_only and args.no_scratch:
         raise SystemExit("--scratch-only and --no-scratch leave nothing to train")
-    mappo_rows, mappo_curves = earlier_mappo_rows(args.mappo_rows, args) if args.scratch_only else ([], [])
+    mappo_rows, mappo_curves = earlier_mappo_rows(args.mappo_rows, args) if args.mappo_rows else ([], [])
     overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
     name = args.name or f"mappo_spread{args.agents}"
     jobs = [
@@ -353,6 +392,7 @@ def main() -> None:
             scratch=not args.no_scratch,
             skip_entropy_anneal=args.skip_entropy_anneal,
             scratch_only=args.scratch_only,
+            mappo_from_rows=args.mappo_rows is not None,
         )
         for seed in args.seeds
     ]
@@ -361,6 +401,8 @@ def main() -> None:
             results = pool.map(run_seed, jobs)
     else:
         results = [run_seed(job) for job in jobs]
+    if mappo_rows and not args.scratch_only:
+        check_mappo_prefix(args.seeds, [result["mappo_curve"] for result in results], mappo_curves)
     rows = mappo_rows + [row for result in results for row in result["rows"]]
 
     markdown = summary_table(rows, args)
@@ -389,7 +431,7 @@ def main() -> None:
         "train_kwargs": {**TRAIN_KWARGS, **overrides},
         "lazy_kwargs": LAZY_KWARGS,
         "skip_entropy_anneal": args.skip_entropy_anneal,
-        "mappo_rows_from": None if args.mappo_rows is None else str(args.mappo_rows),
+        "mappo_rows_from": None if args.mappo_rows is None else [str(path) for path in args.mappo_rows],
     }
     md_path, _ = write_results(name, markdown, raw)
     print(f"wrote {md_path}")

@@ -109,17 +109,45 @@ def test_a_scratch_only_run_takes_the_mappo_rows_of_its_seeds_from_an_earlier_ru
     path = tmp_path / "earlier.json"
     path.write_text(json.dumps(raw))
     args = build_parser().parse_args(["--seeds", "2", "0", "--scratch-only", "--mappo-rows", str(path)])
-    rows, curves = earlier_mappo_rows(path, args)
+    rows, curves = earlier_mappo_rows([path], args)
     assert [(row["model"], row["seed"], row["det_return"]) for row in rows] == [("MAPPO", 2, -57.0), ("MAPPO", 0, -55.0)]
     assert [curve[0]["seed"] for curve in curves] == [2, 0]
     with pytest.raises(ValueError, match="its --agents is 3, here 5"):
-        earlier_mappo_rows(path, build_parser().parse_args(["--agents", "5", "--seeds", "0"]))
+        earlier_mappo_rows([path], build_parser().parse_args(["--agents", "5", "--seeds", "0"]))
     with pytest.raises(ValueError, match="its --timesteps is 400000, here 1000"):
-        earlier_mappo_rows(path, build_parser().parse_args(["--timesteps", "1000", "--seeds", "0"]))
+        earlier_mappo_rows([path], build_parser().parse_args(["--timesteps", "1000", "--seeds", "0"]))
     with pytest.raises(ValueError, match="its --det-episodes is 100, here 1000"):
-        earlier_mappo_rows(path, build_parser().parse_args(["--det-episodes", "1000", "--seeds", "0"]))
-    with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[3\]"):
-        earlier_mappo_rows(path, build_parser().parse_args(["--seeds", "0", "3"]))
+        earlier_mappo_rows([path], build_parser().parse_args(["--det-episodes", "1000", "--seeds", "0"]))
+    with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[3\] \(they hold \[0, 1, 2\]\)"):
+        earlier_mappo_rows([path], build_parser().parse_args(["--seeds", "0", "3"]))
+
+
+def test_mappo_rows_from_several_earlier_runs_merge_by_seed_and_a_retrained_half_must_retrace_their_curves(tmp_path):
+    from benchmarks.mappo_benchmark import build_parser, check_mappo_prefix, earlier_mappo_rows
+
+    paths = []
+    for seeds in ((0, 1), (2, 3)):
+        command = f"python -m benchmarks.mappo_benchmark --agents 5 --seeds {seeds[0]} {seeds[1]} --timesteps 250000"
+        raw = mappo_json(command, [-60.0, -61.0])
+        for row in raw["rows"]:
+            row["seed"] += seeds[0]
+            if row["model"] == "MAPPO":
+                row["det_return"] = -100.0 - row["seed"]
+        raw["curves"] = {"MAPPO 0.0": [[dict(timesteps=40000, r=seed), dict(timesteps=80000, r=-seed)] for seed in seeds]}
+        paths.append(tmp_path / f"earlier{seeds[0]}.json")
+        paths[-1].write_text(json.dumps(raw))
+    args = build_parser().parse_args(["--agents", "5", "--timesteps", "250000", "--seeds", "3", "0"])
+    rows, curves = earlier_mappo_rows(paths, args)
+    assert [(row["seed"], row["det_return"]) for row in rows] == [(3, -103.0), (0, -100.0)]
+    check_mappo_prefix([3, 0], [[dict(timesteps=40000, r=3)], [dict(timesteps=40000, r=0)]], curves)
+    with pytest.raises(ValueError, match="seed 0: the MAPPO trained here to B/2 differs"):
+        check_mappo_prefix([3, 0], [[dict(timesteps=40000, r=3)], [dict(timesteps=40000, r=0.5)]], curves)
+    # a seed in two files must have the same MAPPO row in both
+    clash = json.loads(paths[1].read_text())
+    clash["rows"][0]["seed"] = 0
+    paths[1].write_text(json.dumps(clash))
+    with pytest.raises(ValueError, match="two files hold different MAPPO rows of seed 0"):
+        earlier_mappo_rows(paths, args)
 
 
 def test_fixed_repeat_holds_the_action_and_counts_primitive_steps():

@@ -136,20 +136,23 @@ def lazy_parameter_groups(policy: nn.Module, trainable: str, skip_lr_scale: floa
         param.requires_grad_(id(param) in trainable_ids)
     skip_ids = {id(p) for p in policy.skip_net.parameters()}
     return [
-        {"params": [p for p in trainable_params if id(p) not in skip_ids], "lr_scale": 1.0},
-        {"params": [p for p in trainable_params if id(p) in skip_ids], "lr_scale": skip_lr_scale},
+        {"params": [p for p in trainable_params if id(p) not in skip_ids], "lr_scale": 1.0, "skip_head": False},
+        {"params": [p for p in trainable_params if id(p) in skip_ids], "lr_scale": skip_lr_scale, "skip_head": True},
     ]
 
 
-def set_learning_rate(optimizer: th.optim.Optimizer, learning_rate: float) -> None:
+def set_learning_rate(optimizer: th.optim.Optimizer, learning_rate: float, skip_lr_factor: float = 1.0) -> None:
     """
-    Set each parameter group's learning rate to ``learning_rate`` times its ``"lr_scale"`` (1 where it has none).
+    Set each parameter group's learning rate to ``learning_rate`` times its ``"lr_scale"`` (1 where it has none),
+    and the skip head's group (``"skip_head"``) times ``skip_lr_factor`` as well.
 
     :param optimizer: The optimiser (groups from :func:`lazy_parameter_groups`)
     :param learning_rate: The base learning rate
+    :param skip_lr_factor: Factor of the skip head's group on top of its scale (see ``skip_lr_decay``)
     """
     for group in optimizer.param_groups:
-        group["lr"] = learning_rate * group.get("lr_scale", 1.0)
+        factor = skip_lr_factor if group.get("skip_head", False) else 1.0
+        group["lr"] = learning_rate * group.get("lr_scale", 1.0) * factor
 
 
 def record_lazyact(
@@ -247,6 +250,10 @@ class LazyAlgorithmMixin:
     _n_gradient_steps: int
     num_timesteps: int
     seed: int | None
+    # skip_lr_decay: anneal the skip head's learning rate over the constrained part of each learn() call (see
+    # skip_lr_factor); the progress remaining at which that part began (None: not begun in this call)
+    skip_lr_decay: bool = False
+    _skip_lr_decay_start: float | None = None
 
     def _init_lazy_settings(self, arguments: Mapping[str, Any]) -> None:
         """
@@ -388,11 +395,53 @@ class LazyAlgorithmMixin:
         set_learning_rate(policy.optimizer, learning_rate)
 
     def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
-        """Set the scheduled learning rate, times ``skip_lr_scale`` for the skip head's parameter group."""
+        """
+        Set the scheduled learning rate, times ``skip_lr_scale`` and :attr:`skip_lr_factor` for the skip head's
+        parameter group.
+        """
         learning_rate = self.lr_schedule(self._current_progress_remaining)  # type: ignore[attr-defined]
+        skip_lr_factor = self.skip_lr_factor
         self.logger.record("train/learning_rate", learning_rate)  # type: ignore[attr-defined]
+        if self.skip_lr_decay:
+            self.logger.record("train/skip_lr_factor", skip_lr_factor)  # type: ignore[attr-defined]
         for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
-            set_learning_rate(optimizer, learning_rate)
+            set_learning_rate(optimizer, learning_rate, skip_lr_factor)
+
+    def _in_pretraining(self) -> bool:
+        """:return: Whether an unconstrained pre-training is still to run (LazyMAPPO's ``pretrain_fraction``); no here"""
+        return False
+
+    def _start_skip_lr_decay(self) -> None:
+        """
+        Begin the decay of the skip head's learning rate (``skip_lr_decay``) here: at SB3's progress remaining now,
+        ``1 - num_timesteps / total`` of this ``learn()`` call, the factor is 1, and it falls linearly to 0 at the
+        call's end (see :attr:`skip_lr_factor`). Called at the start of each ``learn()`` call that trains constrained
+        from its first step, and at the end of the pre-training.
+        """
+        total_timesteps = self._total_timesteps  # type: ignore[attr-defined]
+        self._skip_lr_decay_start = 1.0 - self.num_timesteps / total_timesteps if total_timesteps > 0 else 1.0
+
+    @property
+    def skip_lr_factor(self) -> float:
+        """
+        The factor of the skip head's learning rate (on top of ``skip_lr_scale``). With ``skip_lr_decay`` and a target
+        above 0, in the constrained part of a ``learn()`` call: ``progress_remaining / progress_at_its_start`` (SB3's
+        progress remaining), 1 where the constrained part starts and 0 at the call's end. Otherwise 1 (in the
+        pre-training, at target 0, without ``skip_lr_decay``).
+        """
+        start = self._skip_lr_decay_start
+        if not self.skip_lr_decay or start is None or start <= 0.0 or self.lagrangian_callback.target_skip_ratio <= 0.0:
+            return 1.0
+        progress = self._current_progress_remaining  # type: ignore[attr-defined]
+        return min(1.0, max(0.0, progress / start))
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
+        # the constrained part of this call starts now, unless a pre-training runs first (its end starts it)
+        self._skip_lr_decay_start = None
+        if not self._in_pretraining():
+            self._start_skip_lr_decay()
+        return result
 
     def _record_lazyact(self, primitive_steps: np.ndarray, cost_value_losses: list[float]) -> None:
         record_lazyact(

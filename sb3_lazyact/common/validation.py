@@ -26,6 +26,21 @@ def check_choice(name: str, value: Any, choices: Sequence[str]) -> str:
     return value
 
 
+def check_bool(name: str, value: Any, meaning: str = "") -> bool:
+    """
+    Check that ``value`` is a bool (numpy's too; not an int or a string such as ``"False"``).
+
+    :param name: Parameter name, used in the error message
+    :param value: Value given by the user
+    :param meaning: What the switch does, added to the message in parentheses
+    :return: ``value`` as a bool
+    """
+    if not isinstance(value, bool | np.bool_):
+        note = f" ({meaning})" if meaning else ""
+        raise ValueError(f"{name} must be True or False{note}, got {value!r}")
+    return bool(value)
+
+
 def check_int_at_least(name: str, value: Any, minimum: int, meaning: str = "") -> int:
     """
     Check that ``value`` is an int (not a bool) no smaller than ``minimum``.

@@ -46,6 +46,7 @@ from sb3_lazyact.common.training import (
     walk_callbacks,
 )
 from sb3_lazyact.common.validation import (
+    check_bool,
     check_choice,
     check_finite_step,
     check_int_at_least,
@@ -375,6 +376,15 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param lagrangian_scale: Units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see :class:`sb3_lazyact.LazyPPO`)
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
+    :param skip_lr_decay: Anneal the skip head's learning rate linearly over the constrained part of each
+        ``learn()`` call: times ``progress_remaining / progress_remaining_at_its_start`` (SB3's progress), 1 where the
+        constrained phase starts (the end of the pre-training, or the call's start) and 0 at the call's end; constant
+        in the pre-training and at target 0 (see
+        :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.skip_lr_factor`). At a constant rate the deployed skip
+        ratio moves by up to 0.08 in one rollout's update, also while the multiplier holds the band, so the policy
+        the last update leaves is a draw from that swing (N=5 simple_spread, eps 0.4: between 0.35 and 0.46 over
+        the last 60k steps of one seed); annealed, the last updates are small and the multiplier's last
+        adjustments hold. A resumed ``learn()`` starts the decay afresh from the full rate
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
         converted to decisions at the target, ``max(1, round(128 * (1 - eps)))`` (see
         :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`, the rule of LazyPPO's default), so that a rollout
@@ -437,6 +447,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         lagrangian_scale: str = "reward",
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
+        skip_lr_decay: bool = True,
         n_steps: int | None = None,
         batch_size: int = 256,
         n_epochs: int | None = None,
@@ -517,6 +528,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         policy_kwargs = default_skip_initialisation(policy_kwargs, target_skip_ratio)
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
+        )
+        self.skip_lr_decay = check_bool(
+            "skip_lr_decay", skip_lr_decay, "anneal the skip head's learning rate over the constrained phase"
         )
         super().__init__(policy=policy, env=None, **on_policy_arguments(locals()))  # type: ignore[arg-type]
         self._init_lazy_settings(locals())
@@ -1165,8 +1179,13 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             action_net.weight[:, latent_dim + 1 :] = action_net.weight[:, latent_dim : latent_dim + 1]
         self.policy.optimizer.state.clear()
         self.lagrangian_callback.start_at(self._n_gradient_steps)
+        self._start_skip_lr_decay()
         self._eval_step_budget = 0.0
         self._eval_budget_timesteps = self.num_timesteps
+
+    def _in_pretraining(self) -> bool:
+        """:return: Whether pre-training steps are still to run (see ``pretrain_fraction``)"""
+        return bool(self._pretrain_timesteps_left)
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         given = callback if isinstance(callback, list) else [callback] if isinstance(callback, BaseCallback) else []
@@ -1353,6 +1372,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         arguments.update(legacy_settings(data))
         if "pretrain_fraction" not in data:  # saved before pre-training existed: trained constrained from the start
             arguments["pretrain_fraction"] = 0.0
+        if "skip_lr_decay" not in data:  # saved before the decay existed: its skip head learnt at a constant rate
+            arguments["skip_lr_decay"] = False
         arguments.update(kwargs)
         model = cls(policy_class, env_fn, device=device, _init_setup_model=False, **arguments)  # type: ignore[arg-type]
         saved, current = data.get("env_signature"), model.env_signature
@@ -1368,9 +1389,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         model._setup_model()
         model.set_parameters(params, exact_match=True, device=device)
         # the saved optimiser state brings back the saved learning rates and scales: the model's own ones apply
-        for group, lr_scale in zip(model.policy.optimizer.param_groups, (1.0, model.skip_lr_scale), strict=True):
-            group["lr_scale"] = lr_scale
-        set_learning_rate(model.policy.optimizer, model.lr_schedule(model._current_progress_remaining))
+        for group, lr_scale, skip_head in zip(
+            model.policy.optimizer.param_groups, (1.0, model.skip_lr_scale), (False, True), strict=True
+        ):
+            group["lr_scale"], group["skip_head"] = lr_scale, skip_head
+        set_learning_rate(model.policy.optimizer, model.lr_schedule(model._current_progress_remaining), model.skip_lr_factor)
         restore_multiplier_state(
             model.lagrangian_callback,
             saved_state,

@@ -70,6 +70,7 @@ from sb3_lazyact.common.training import (
     walk_callbacks,
 )
 from sb3_lazyact.common.validation import (
+    check_bool,
     check_choice,
     check_finite_step,
     check_int_at_least,
@@ -234,6 +235,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         advantages (see :func:`sb3_lazyact.common.losses.lagrangian_advantage`)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (its gradient carries
         a weaker signal than the action head's: the effect of a skip length shows only in later rewards)
+    :param skip_lr_decay: Anneal the skip head's learning rate linearly to 0 over each ``learn()`` call (see
+        :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.skip_lr_factor`; at target 0 it stays constant).
+        LazyMAPPO's default; off here because LazyPPO's committed benchmarks were measured at a constant rate and
+        the decay has been measured on LazyMAPPO only
     :param n_steps: Decisions per env per rollout; default SB3 PPO's 2048 primitive steps converted to decisions at
         the target, ``round(2048 * (1 - eps))`` (see :func:`~sb3_lazyact.common.semi_mdp.decisions_at_target`), so
         that at eps 0 a LazyPPO collects the rollouts of SB3's default PPO
@@ -294,6 +299,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         factored_policy_loss: bool = True,
         lagrangian_scale: str = "reward",
         skip_lr_scale: float = 1.0,
+        skip_lr_decay: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -311,6 +317,9 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         gamma = check_gamma(gamma)
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
+        )
+        self.skip_lr_decay = check_bool(
+            "skip_lr_decay", skip_lr_decay, "anneal the skip head's learning rate over each learn() call"
         )
         check_ppo_arguments(
             learning_rate=learning_rate,
