@@ -4,7 +4,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecFrameStack, VecNormalize
 
@@ -321,3 +321,39 @@ def test_skip_head_learning_rate_scale():
     assert skip_group["lr"] == pytest.approx(4e-3)
     with pytest.raises(ValueError, match="skip_lr_scale must be a finite float > 0, got 0"):
         LazyPPO("MlpPolicy", "CartPole-v1", skip_lr_scale=0)
+    assert not model.skip_lr_decay  # off by default in LazyPPO
+
+
+class StopAt(BaseCallback):
+    """Stops training at ``timesteps`` primitive steps."""
+
+    def __init__(self, timesteps: int) -> None:
+        super().__init__()
+        self.timesteps = timesteps
+
+    def _on_step(self) -> bool:
+        return self.num_timesteps < self.timesteps
+
+
+def test_skip_lr_decay_anneals_the_skip_heads_rate_over_each_learn_call_and_is_refused_if_not_a_bool():
+    model = LazyPPO(
+        "MlpPolicy",
+        "CartPole-v1",
+        max_skip=2,
+        target_skip_ratio=0.5,
+        learning_rate=1e-3,
+        skip_lr_scale=4.0,
+        skip_lr_decay=True,
+        **SMALL,
+    )
+    skip_group = model.policy.optimizer.param_groups[1]
+    assert skip_group["skip_head"] and skip_group["lr"] == pytest.approx(4e-3)
+    # stopped half-way through the call: the factor is SB3's progress remaining, 1 at the call's start
+    model.learn(800, callback=StopAt(400))
+    progress = model._current_progress_remaining
+    assert model._skip_lr_decay_start == 1.0 and 0.3 < progress < 0.7
+    assert model.skip_lr_factor == pytest.approx(progress)
+    assert skip_group["lr"] == pytest.approx(4e-3 * progress)
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    with pytest.raises(ValueError, match=r"skip_lr_decay must be True or False .*got 'yes'"):
+        LazyPPO("MlpPolicy", "CartPole-v1", skip_lr_decay="yes")

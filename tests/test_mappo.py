@@ -462,7 +462,7 @@ def test_the_constraint_moves_the_skip_ratio_from_a_policy_that_skips_nothing():
     from sb3_lazyact.common.lagrangian import skip_ratio
 
     ratios = {}
-    for target in (0.0, 0.5):
+    for target, skip_lr_decay in ((0.0, True), (0.5, True), (0.5, False)):
         model = LazyMAPPO(
             "MlpPolicy",
             lambda: TargetMatchEnv(die_agent=None, max_steps=30),
@@ -477,13 +477,18 @@ def test_the_constraint_moves_the_skip_ratio_from_a_policy_that_skips_nothing():
             learning_rate=1e-3,
             seed=0,
             policy_kwargs=dict(initial_no_skip_prob=0.95),
+            skip_lr_decay=skip_lr_decay,
         )
         model.learn(120)
         assert skip_ratio(model.rollout_buffer.data["primitive_steps"]) < 0.1
         model.learn(120 * 19, reset_num_timesteps=False)
-        ratios[target] = skip_ratio(model.rollout_buffer.data["primitive_steps"])
+        ratios[target, skip_lr_decay] = skip_ratio(model.rollout_buffer.data["primitive_steps"])
         assert (model.alpha > 1.0) == (target > 0)
-    assert ratios[0.5] > 0.3 and ratios[0.5] > ratios[0.0] + 0.1, ratios
+    # at a constant rate the skip head moves furthest; the default decay (a linear fall of its rate to 0 over the
+    # call) halves its total step, and the ratio still moves well above the unconstrained one (measured: 0.33, 0.24
+    # and 0.07)
+    assert ratios[0.5, False] > 0.3, ratios
+    assert ratios[0.5, True] > ratios[0.0, True] + 0.12, ratios
 
 
 def test_options_pid_constant_cost_and_skip_learning_rate(tmp_path):

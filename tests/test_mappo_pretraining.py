@@ -227,3 +227,82 @@ def test_a_model_constrained_from_the_first_step_or_without_skipping_is_set_up_a
     assert not th.allclose(
         first_step.policy.mlp_extractor.policy_net[0].weight, pre_training.policy.mlp_extractor.policy_net[0].weight
     )
+
+
+class LearningRateLog(BaseCallback):
+    """At each rollout's start (after the previous train()): the learning rate of each group and the progress."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rows: list[tuple[bool, float, float, float]] = []
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        model = self.model
+        other, skip = (group["lr"] for group in model.policy.optimizer.param_groups)
+        self.rows.append((model._in_pretraining(), model._current_progress_remaining, other, skip))
+
+
+def test_the_skip_heads_learning_rate_falls_linearly_to_zero_over_the_constrained_phase_of_each_learn_call():
+    model = long_episode_model(pretrain_fraction=0.25, learning_rate=1e-3, skip_lr_scale=2.0)
+    assert model.skip_lr_decay  # LazyMAPPO's default
+    log = LearningRateLog()
+    model.learn(480, callback=log)
+    constrained = [row for row in log.rows[1:] if not row[0]]
+    pretraining = [row for row in log.rows[1:] if row[0]]
+    assert pretraining and len(constrained) >= 10
+    # the rest of the network keeps its rate; the skip head its full scaled rate in the pre-training
+    assert all(other == pytest.approx(1e-3) for _, _, other, _ in log.rows)
+    assert all(skip == pytest.approx(2e-3) for _, _, _, skip in pretraining)
+    # then 2e-3 * progress / progress at the switch: linear in the progress, to 0 at the end of the call
+    start = model._skip_lr_decay_start
+    assert start == pytest.approx(0.75, abs=0.05)
+    for _, progress, _, skip in constrained:
+        assert skip == pytest.approx(2e-3 * progress / start)
+    assert constrained[-1][3] < 0.2 * 2e-3
+    model.train()  # the last train(), at progress 0
+    assert model.policy.optimizer.param_groups[1]["lr"] == pytest.approx(0.0)
+    # a resumed call starts its decay from the full rate again
+    again = LearningRateLog()
+    model.learn(96, callback=again, reset_num_timesteps=False)
+    assert again.rows[1][3] == pytest.approx(2e-3 * again.rows[1][1] / model._skip_lr_decay_start)
+    assert again.rows[1][3] > 0.5 * 2e-3
+
+
+@pytest.mark.parametrize("settings", [dict(skip_lr_decay=False), dict(target_skip_ratio=0.0)])
+def test_without_the_decay_or_at_target_zero_the_skip_head_keeps_its_rate(settings):
+    model = long_episode_model(pretrain_fraction=0.0, learning_rate=1e-3, skip_lr_scale=2.0, **settings)
+    log = LearningRateLog()
+    model.learn(192, callback=log)
+    assert all(skip == pytest.approx(2e-3) for _, _, _, skip in log.rows)
+    assert model.skip_lr_factor == 1.0
+
+
+def test_skip_lr_decay_is_saved_and_a_file_from_before_it_loads_at_a_constant_rate(tmp_path):
+    env = lambda: TargetMatchEnv(die_agent=None, max_steps=100)  # noqa: E731
+    model = long_episode_model(pretrain_fraction=0.0, skip_lr_decay=False)
+    model.learn(24)
+    model.save(tmp_path / "off.zip")
+    assert LazyMAPPO.load(tmp_path / "off.zip", env).skip_lr_decay is False
+    model = long_episode_model(pretrain_fraction=0.0)
+    model.learn(24)
+    path = tmp_path / "old.zip"
+    model.save(path)
+    assert LazyMAPPO.load(path, env).skip_lr_decay is True
+    with zipfile.ZipFile(path) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    del data["skip_lr_decay"]
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)
+    assert LazyMAPPO.load(path, env).skip_lr_decay is False
+
+
+@pytest.mark.parametrize("value", ["False", 1, None])
+def test_a_bad_skip_lr_decay_is_refused_by_name(value):
+    with pytest.raises(ValueError, match=rf"skip_lr_decay must be True or False .*got {value!r}"):
+        long_episode_model(skip_lr_decay=value)

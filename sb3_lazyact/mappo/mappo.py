@@ -106,6 +106,8 @@ RESTORED_STATE = (
     "_eval_episode_length",
     # pretrain_fraction: the primitive steps of unconstrained pre-training still to run (None: not fixed yet)
     "_pretrain_timesteps_left",
+    # skip_lr_decay: the progress remaining where the decay of the last learn() call began (the saved learning rates)
+    "_skip_lr_decay_start",
 )
 
 # pretrain_fraction=None: the fraction of the first learn() budget pre-trained without skipping at a target above 0
@@ -298,7 +300,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     ``mappo_spread5_eps04_finetuned_pooled.md``). The count is in primitive steps and is saved
     with the model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later
     ``learn()`` does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop)
-    pre-trains a fraction of the first chunk only: train in one call with SB3 callbacks for checkpoints and curves, or
+    pre-trains a fraction of the first chunk only, and restarts the decay of the skip head's learning rate
+    (``skip_lr_decay``) in every chunk: train in one call with SB3 callbacks for checkpoints and curves, or
     pre-train a MAPPO (``max_skip=0``) yourself and fine-tune it with :meth:`from_mappo`.
 
     Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
