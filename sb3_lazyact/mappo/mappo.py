@@ -272,7 +272,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     3 per adjustment), the ratio swung between 0.11 and 0.37 around a target of 0.2, alpha never settled and the
     return from scratch fell 18 % below MAPPO's; alpha weighs the cost in standard deviations of the
     reward advantage (``lagrangian_scale="reward"``). The skip head starts as LazyPPO's does
-    (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target).
+    (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target),
+    and unlike LazyPPO's its learning rate falls linearly to 0 over the constrained phase (``skip_lr_decay``), so
+    that the deployed skip ratio of the policy the last update leaves is not a draw from the swing of one update.
     ``max_skip=0`` is plain MAPPO with the same code.
 
     Pre-training: training is the paper's two phases, unconstrained pre-training then constrained fine-tuning, in one
@@ -384,10 +386,13 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         constrained phase starts (the end of the pre-training, or the call's start) and 0 at the call's end; constant
         in the pre-training and at target 0 (see
         :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.skip_lr_factor`). At a constant rate the deployed skip
-        ratio moves by up to 0.08 in one rollout's update, also while the multiplier holds the band, so the policy
+        ratio moves by up to 0.06 in one rollout's update, also while the multiplier holds the band, so the policy
         the last update leaves is a draw from that swing (N=5 simple_spread, eps 0.4: between 0.35 and 0.46 over
         the last 60k steps of one seed); annealed, the last updates are small and the multiplier's last
-        adjustments hold. A resumed ``learn()`` starts the decay afresh from the full rate
+        adjustments hold (fine-tuned N=5 at eps 0.4 over fourteen seeds: deployed 0.411-0.466, against 0.365-0.498
+        at a constant rate; ``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``). The total step
+        of the skip head over the phase halves: a phase too short to reach the target at a constant rate ends
+        further from it. A resumed ``learn()`` starts the decay afresh from the full rate
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
         converted to decisions at the target, ``max(1, round(128 * (1 - eps)))`` (see
         :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`, the rule of LazyPPO's default), so that a rollout
