@@ -161,7 +161,10 @@ def test_load_overrides_step_size_interval_gains_initial_alpha_and_learning_rate
     # the schedule is rebased on the new interval: no burst of adjustments, none until step 1000
     assert callback.n_adjustments == gradient_steps // 1000
     assert not callback.maybe_update(gradient_steps + 1)
-    assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [2e-4, pytest.approx(6e-4)]
+    # the skip head at 3 times the new rate, times the decay factor of the saved call (skip_lr_decay, restored)
+    assert [g["lr_scale"] for g in loaded.policy.optimizer.param_groups] == [1.0, 3.0]
+    assert loaded.skip_lr_factor == model.skip_lr_factor
+    assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [2e-4, pytest.approx(6e-4 * model.skip_lr_factor)]
     # another interval: one adjustment at its next multiple (the saved count would mean none for a long time)
     loaded = LazyMAPPO.load(str(tmp_path / "m.pt"), env_fn, alpha_update_interval=2)
     callback = loaded.lagrangian_callback
