@@ -390,7 +390,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         the last update leaves is a draw from that swing (N=5 simple_spread, eps 0.4: between 0.35 and 0.46 over
         the last 60k steps of one seed); annealed, the last updates are small and the multiplier's last
         adjustments hold (fine-tuned N=5 at eps 0.4 over fourteen seeds: deployed 0.411-0.466, against 0.365-0.498
-        at a constant rate; ``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``). The total step
+        at a constant rate; ``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``; from scratch,
+        seeds 0-5, one seed deployed 0.364, under the band, so it does not hold the band everywhere). The total step
         of the skip head over the phase halves: a phase too short to reach the target at a constant rate ends
         further from it. A resumed ``learn()`` starts the decay afresh from the full rate
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
