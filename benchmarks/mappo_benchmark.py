@@ -157,9 +157,11 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
 
     :param job: ``seed``, ``agents``, ``targets``, ``timesteps``, ``curve_every``, ``overrides`` and optionally
         ``det_episodes`` (default ``DET_EPISODES``), ``scratch`` (default True: also train a LazyMAPPO from scratch
-        per target, beside the fine-tuned one) and
+        per target, beside the fine-tuned one),
         ``skip_entropy_anneal`` (default None: LazyMAPPO's ``skip_ent_coef``; a float c: the lazy rows get
-        ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01)
+        ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01) and
+        ``earlier_mappo_curve`` (default None: the MAPPO trains the whole budget and has its row here; a curve from
+        ``--mappo-rows``: the MAPPO trains to B/2 only, and the job stops there unless its curve retraces that one)
     :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
     """
     th.set_num_threads(1)
@@ -185,7 +187,6 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         print(f"seed {seed} {name} target {target}: {row}", flush=True)
 
     fine_tune = not job.get("scratch_only", False)
-    mappo_curve: list[dict[str, float]] = []
     if fine_tune:
         start = time.perf_counter()
         mappo = LazyMAPPO("MlpPolicy", env_fn, max_skip=0, seed=seed, **kwargs)
@@ -194,7 +195,10 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         snapshot_dir = tempfile.TemporaryDirectory()
         snapshot = Path(snapshot_dir.name) / "mappo.pt"
         mappo.save(str(snapshot))
-        if not job.get("mappo_from_rows", False):  # else its row is an earlier run's (see --mappo-rows)
+        earlier_curve = job.get("earlier_mappo_curve")
+        if earlier_curve is not None:  # its row is an earlier run's (see --mappo-rows): stop now if it differs
+            check_mappo_prefix([seed], [mappo_curve], [earlier_curve])
+        else:
             mappo_curve += train_with_curve(mappo, timesteps - timesteps // 2, curve_every)
             finish("MAPPO", 0.0, mappo, mappo_curve, time.perf_counter() - start)
     grid = None
@@ -231,7 +235,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
             grid = result["decision_grids"][0]
     if fine_tune:
         snapshot_dir.cleanup()
-    return dict(rows=rows, curves=curves, grid=None if grid is None else grid.tolist(), mappo_curve=mappo_curve)
+    return dict(rows=rows, curves=curves, grid=None if grid is None else grid.tolist())
 
 
 def plot_curves(curves: dict[str, list[list[dict[str, float]]]], path: Any, title: str) -> None:
@@ -392,17 +396,15 @@ def main() -> None:
             scratch=not args.no_scratch,
             skip_entropy_anneal=args.skip_entropy_anneal,
             scratch_only=args.scratch_only,
-            mappo_from_rows=args.mappo_rows is not None,
+            earlier_mappo_curve=mappo_curves[index] if mappo_curves and not args.scratch_only else None,
         )
-        for seed in args.seeds
+        for index, seed in enumerate(args.seeds)
     ]
     if args.jobs > 1:
         with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
             results = pool.map(run_seed, jobs)
     else:
         results = [run_seed(job) for job in jobs]
-    if mappo_rows and not args.scratch_only:
-        check_mappo_prefix(args.seeds, [result["mappo_curve"] for result in results], mappo_curves)
     rows = mappo_rows + [row for result in results for row in result["rows"]]
 
     markdown = summary_table(rows, args)
