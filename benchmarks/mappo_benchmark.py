@@ -23,11 +23,12 @@ against primitive steps) are logged every ``--curve-every`` steps and plotted; t
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
 torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives
 the lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01;
-LazyMAPPO's is 0). ``--mappo-rows RESULT.json [...]`` takes the MAPPO rows and curves of the seeds from earlier results
-of the same agents and budget (the MAPPO is deterministic: its rows reproduce to the last digit from run to run):
-with ``--scratch-only`` no MAPPO is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows'
-snapshot, and its curve there must equal the earlier one point for point (else the run stops: the MAPPO's code path
-changed, and the earlier rows are not this code's).
+LazyMAPPO's is 0); ``--skip-lr-decay`` gives them ``skip_lr_decay=True``. ``--mappo-rows RESULT.json [...]`` takes
+the MAPPO rows and curves of the seeds from earlier results of the same agents and budget (the MAPPO is
+deterministic: its rows reproduce to the last digit from run to run): with ``--scratch-only`` no MAPPO is trained;
+otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows' snapshot, and its curve there must equal the
+earlier one point for point (else the run stops: the MAPPO's code path changed, and the earlier rows are not this
+code's).
 
     python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --targets 0.2 0.4 --timesteps 400000 --jobs 3
     python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --targets 0.2 0.4 --timesteps 250000 --jobs 2
@@ -159,7 +160,9 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         ``det_episodes`` (default ``DET_EPISODES``), ``scratch`` (default True: also train a LazyMAPPO from scratch
         per target, beside the fine-tuned one),
         ``skip_entropy_anneal`` (default None: LazyMAPPO's ``skip_ent_coef``; a float c: the lazy rows get
-        ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01) and
+        ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01),
+        ``skip_lr_decay`` (default False: LazyMAPPO's default, a constant rate; True: the lazy rows get
+        ``skip_lr_decay=True``) and
         ``earlier_mappo_curve`` (default None: the MAPPO trains the whole budget and has its row here; a curve from
         ``--mappo-rows``: the MAPPO trains to B/2 only, and the job stops there unless its curve retraces that one)
     :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
@@ -172,6 +175,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     lazy_kwargs = dict(LAZY_KWARGS)
     if job.get("skip_entropy_anneal") is not None:
         lazy_kwargs["skip_ent_coef"] = LinearSchedule(0.0, job["skip_entropy_anneal"], 1.0)
+    if job.get("skip_lr_decay", False):
+        lazy_kwargs["skip_lr_decay"] = True
 
     def finish(name: str, target: float, model: LazyMAPPO, curve: list[dict[str, float]], seconds: float) -> None:
         row = dict(
@@ -293,6 +298,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the lazy rows' skip_ent_coef: LinearSchedule(0.0, C, 1.0) (default: LazyMAPPO's, 0)",
     )
     parser.add_argument(
+        "--skip-lr-decay",
+        action="store_true",
+        help="the lazy rows anneal the skip head's learning rate (skip_lr_decay=True; LazyMAPPO's default from fa877ad "
+        "until it was turned off again, so the *_lrdecay results, run then without this flag, need it to be re-run)",
+    )
+    parser.add_argument(
         "--scratch-only",
         action="store_true",
         help="train the rows from scratch alone, the MAPPO rows taken from --mappo-rows",
@@ -395,6 +406,7 @@ def main() -> None:
             overrides=overrides,
             scratch=not args.no_scratch,
             skip_entropy_anneal=args.skip_entropy_anneal,
+            skip_lr_decay=args.skip_lr_decay,
             scratch_only=args.scratch_only,
             earlier_mappo_curve=mappo_curves[index] if mappo_curves and not args.scratch_only else None,
         )
@@ -433,6 +445,7 @@ def main() -> None:
         "train_kwargs": {**TRAIN_KWARGS, **overrides},
         "lazy_kwargs": LAZY_KWARGS,
         "skip_entropy_anneal": args.skip_entropy_anneal,
+        "skip_lr_decay": args.skip_lr_decay,
         "mappo_rows_from": None if args.mappo_rows is None else [str(path) for path in args.mappo_rows],
     }
     md_path, _ = write_results(name, markdown, raw)

@@ -5,8 +5,8 @@ lazy model's paired difference to the MAPPO of the same seed and that difference
 The MAPPO, fine-tuned and from-scratch rows of one seed are deterministic (they reproduce to the last digit from run
 to run), so results that ran different seeds of the same settings pool into one larger run: a ``--scratch-only`` run,
 its ``--mappo-rows`` result and a later run of further seeds. The results must share ``--agents``, ``--timesteps``,
-``--set``, ``--det-episodes`` and ``--skip-entropy-anneal``; a row present in two of them (the MAPPO rows a
-``--scratch-only`` run copies) must be the same in both.
+``--set``, ``--det-episodes``, ``--skip-entropy-anneal`` and ``--skip-lr-decay``; a row present in two of them (the
+MAPPO rows a ``--scratch-only`` run copies) must be the same in both.
 
 Per lazy model and target, over the seeds that have both it and a MAPPO row: the mean return against MAPPO's,
 ``(lazy - MAPPO) / |MAPPO|`` (the benchmark's 'vs MAPPO'), the standard deviation of the per-seed differences, the
@@ -34,7 +34,7 @@ from benchmarks.common import write_results
 from benchmarks.compare_runs import NOISE_FACTOR  # the interval reported is the mean difference +- this many SE
 from benchmarks.constraint_defaults import BAND_ABOVE, BAND_BELOW  # the deployed skip ratio's band (issue 13)
 
-SETTINGS = ("agents", "timesteps", "set", "det_episodes", "skip_entropy_anneal")
+SETTINGS = ("agents", "timesteps", "set", "det_episodes", "skip_entropy_anneal", "skip_lr_decay")
 
 
 def pool_rows(raws: dict[str, dict[str, Any]], models: list[str] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:

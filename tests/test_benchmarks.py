@@ -369,6 +369,9 @@ def test_pooled_mappo_runs_pair_each_lazy_seed_with_its_mappo_and_refuse_mismatc
     other_budget = mappo_json(command.format("5").replace("400000", "250000"), [-50.0])
     with pytest.raises(ValueError, match="other: its --timesteps is 250000, first's is 400000"):
         pool_rows({"first": first, "other": other_budget})
+    annealed = mappo_json(command.format("5") + " --skip-lr-decay", [-50.0])
+    with pytest.raises(ValueError, match="annealed: its --skip-lr-decay is True, first's is False"):
+        pool_rows({"first": first, "annealed": annealed})
     with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[1\]"):
         paired_differences([row for row in rows if (row["model"], row["seed"]) != ("MAPPO", 1)])
 

@@ -161,7 +161,7 @@ def test_load_overrides_step_size_interval_gains_initial_alpha_and_learning_rate
     # the schedule is rebased on the new interval: no burst of adjustments, none until step 1000
     assert callback.n_adjustments == gradient_steps // 1000
     assert not callback.maybe_update(gradient_steps + 1)
-    # the skip head at 3 times the new rate, times the decay factor of the saved call (skip_lr_decay, restored)
+    # the skip head at 3 times the new rate, times the decay factor of the saved call (1: a constant rate by default)
     assert [g["lr_scale"] for g in loaded.policy.optimizer.param_groups] == [1.0, 3.0]
     assert loaded.skip_lr_factor == model.skip_lr_factor
     assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [2e-4, pytest.approx(6e-4 * model.skip_lr_factor)]

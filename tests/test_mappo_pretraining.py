@@ -245,9 +245,24 @@ class LearningRateLog(BaseCallback):
         self.rows.append((model._in_pretraining(), model._current_progress_remaining, other, skip))
 
 
+class StopAfterRollouts(BaseCallback):
+    """Stop ``learn()`` at the first step of the rollout after ``n_rollouts`` were trained."""
+
+    def __init__(self, n_rollouts: int) -> None:
+        super().__init__()
+        self.n_rollouts = n_rollouts
+        self.n_started = 0
+
+    def _on_rollout_start(self) -> None:
+        self.n_started += 1
+
+    def _on_step(self) -> bool:
+        return self.n_started <= self.n_rollouts
+
+
 def test_the_skip_heads_learning_rate_falls_linearly_to_zero_over_the_constrained_phase_of_each_learn_call():
-    model = long_episode_model(pretrain_fraction=0.25, learning_rate=1e-3, skip_lr_scale=2.0)
-    assert model.skip_lr_decay  # LazyMAPPO's default
+    assert not long_episode_model().skip_lr_decay  # off by default: LazyMAPPO's skip head learns at a constant rate
+    model = long_episode_model(pretrain_fraction=0.25, learning_rate=1e-3, skip_lr_scale=2.0, skip_lr_decay=True)
     log = LearningRateLog()
     model.learn(480, callback=log)
     constrained = [row for row in log.rows[1:] if not row[0]]
@@ -271,7 +286,7 @@ def test_the_skip_heads_learning_rate_falls_linearly_to_zero_over_the_constraine
     assert again.rows[1][3] > 0.5 * 2e-3
 
 
-@pytest.mark.parametrize("settings", [dict(skip_lr_decay=False), dict(target_skip_ratio=0.0)])
+@pytest.mark.parametrize("settings", [dict(), dict(skip_lr_decay=True, target_skip_ratio=0.0)])
 def test_without_the_decay_or_at_target_zero_the_skip_head_keeps_its_rate(settings):
     model = long_episode_model(pretrain_fraction=0.0, learning_rate=1e-3, skip_lr_scale=2.0, **settings)
     log = LearningRateLog()
@@ -286,11 +301,15 @@ def test_skip_lr_decay_is_saved_and_a_file_from_before_it_loads_at_a_constant_ra
     model.learn(24)
     model.save(tmp_path / "off.zip")
     assert LazyMAPPO.load(tmp_path / "off.zip", env).skip_lr_decay is False
-    model = long_episode_model(pretrain_fraction=0.0)
-    model.learn(24)
+    model = long_episode_model(pretrain_fraction=0.0, skip_lr_decay=True)
+    model.learn(96, callback=StopAfterRollouts(2))  # stopped part-way, where the skip head's rate is decayed
     path = tmp_path / "old.zip"
     model.save(path)
-    assert LazyMAPPO.load(path, env).skip_lr_decay is True
+    loaded = LazyMAPPO.load(path, env)
+    # the decay's start is restored with it, so the loaded skip head learns at the saved (decayed) rate
+    assert loaded.skip_lr_decay is True and loaded._skip_lr_decay_start == model._skip_lr_decay_start
+    assert 0.0 < loaded.skip_lr_factor == model.skip_lr_factor < 1.0
+    assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [g["lr"] for g in model.policy.optimizer.param_groups]
     with zipfile.ZipFile(path) as archive:
         entries = {name: archive.read(name) for name in archive.namelist()}
     data = json.loads(entries["data"])

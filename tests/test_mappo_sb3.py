@@ -99,7 +99,7 @@ def test_checkpoint_callback_progress_bar_tensorboard_and_resume_from_the_checkp
 
 
 def test_learn_resumed_with_reset_num_timesteps_false_is_one_uninterrupted_run():
-    # at a constant skip learning rate: with skip_lr_decay (the default) each learn() call anneals the skip head's
+    # at a constant skip learning rate (the default): with skip_lr_decay each learn() call anneals the skip head's
     # rate over its own budget (as an SB3 learning-rate schedule follows each call's progress), so a split run and a
     # whole one differ by their rates (tests/test_mappo_pretraining.py)
     split = constrained_model(max_skip=2, seed=3, skip_lr_decay=False)

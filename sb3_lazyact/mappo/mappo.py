@@ -272,9 +272,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     3 per adjustment), the ratio swung between 0.11 and 0.37 around a target of 0.2, alpha never settled and the
     return from scratch fell 18 % below MAPPO's; alpha weighs the cost in standard deviations of the
     reward advantage (``lagrangian_scale="reward"``). The skip head starts as LazyPPO's does
-    (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target),
-    and unlike LazyPPO's its learning rate falls linearly to 0 over the constrained phase (``skip_lr_decay``), so
-    that the deployed skip ratio of the policy the last update leaves is not a draw from the swing of one update.
+    (:func:`sb3_lazyact.common.policies.default_skip_initialisation`: the maximum-entropy ``pi_k`` at the target)
+    and learns at a constant rate, as LazyPPO's does (``skip_lr_decay`` anneals it instead; measured, not the default).
     ``max_skip=0`` is plain MAPPO with the same code.
 
     Pre-training: training is the paper's two phases, unconstrained pre-training then constrained fine-tuning, in one
@@ -302,8 +301,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     ``mappo_spread5_eps04_finetuned_pooled.md``). The count is in primitive steps and is saved
     with the model, so ``learn(reset_num_timesteps=False)`` and a loaded model go on where it stopped; a later
     ``learn()`` does not pre-train again. Training in chunks (``learn(chunk, reset_num_timesteps=False)`` in a loop)
-    pre-trains a fraction of the first chunk only, and restarts the decay of the skip head's learning rate
-    (``skip_lr_decay``) in every chunk: train in one call with SB3 callbacks for checkpoints and curves, or
+    pre-trains a fraction of the first chunk only (and, with ``skip_lr_decay``, restarts the decay of the skip head's
+    learning rate in every chunk): train in one call with SB3 callbacks for checkpoints and curves, or
     pre-train a MAPPO (``max_skip=0``) yourself and fine-tune it with :meth:`from_mappo`.
 
     Environments: ``env_fn`` is called ``n_envs`` times; the copies are stepped in this process
@@ -385,14 +384,15 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         ``learn()`` call: times ``progress_remaining / progress_remaining_at_its_start`` (SB3's progress), 1 where the
         constrained phase starts (the end of the pre-training, or the call's start) and 0 at the call's end; constant
         in the pre-training and at target 0 (see
-        :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.skip_lr_factor`). At a constant rate the deployed skip
-        ratio moves by up to 0.06 in one rollout's update, also while the multiplier holds the band, so the policy
-        the last update leaves is a draw from that swing (N=5 simple_spread, eps 0.4: between 0.35 and 0.46 over
-        the last 60k steps of one seed); annealed, the last updates are small and the multiplier's last
-        adjustments hold (fine-tuned N=5 at eps 0.4 over fourteen seeds: deployed 0.411-0.466, against 0.365-0.498
-        at a constant rate; ``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``; from scratch,
-        seeds 0-5, one seed deployed 0.364, under the band, so it does not hold the band everywhere). The total step
-        of the skip head over the phase halves: a phase too short to reach the target at a constant rate ends
+        :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.skip_lr_factor`). Default False, a constant rate. At a
+        constant rate the deployed skip ratio moves by up to 0.06 in one rollout's update, also while the multiplier
+        holds the band, so the policy the last update leaves is a draw from that swing (N=5 simple_spread, eps 0.4:
+        between 0.35 and 0.46 over the last 60k steps of one seed). Annealed, the last updates are small: fine-tuned
+        N=5 at eps 0.4 over fourteen seeds deployed 0.411-0.466, against 0.365-0.498 at a constant rate, but its
+        return fell from 0.6 % to 2.1 % under MAPPO's, and from scratch (seeds 0-5) one seed deployed 0.364 and the
+        return fell from 1.8 % to 3.1 % under (``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``,
+        ``mappo_spread5_eps04_scratch_lrdecay_seeds0to5_pooled.md``), so it is an option, not the default. The total
+        step of the skip head over the phase halves: a phase too short to reach the target at a constant rate ends
         further from it. A resumed ``learn()`` starts the decay afresh from the full rate
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
         converted to decisions at the target, ``max(1, round(128 * (1 - eps)))`` (see
@@ -456,7 +456,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         lagrangian_scale: str = "reward",
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
-        skip_lr_decay: bool = True,
+        skip_lr_decay: bool = False,
         n_steps: int | None = None,
         batch_size: int = 256,
         n_epochs: int | None = None,
