@@ -389,8 +389,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         holds the band, so the policy the last update leaves is a draw from that swing (N=5 simple_spread, eps 0.4:
         between 0.35 and 0.46 over the last 60k steps of one seed). Annealed, the last updates are small: fine-tuned
         N=5 at eps 0.4 over fourteen seeds deployed 0.411-0.466, against 0.365-0.498 at a constant rate, but its
-        return fell from 0.6 % to 2.1 % under MAPPO's, and from scratch (seeds 0-5) one seed deployed 0.364 and the
-        return fell from 1.8 % to 3.1 % under (``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``,
+        return fell from 0.6 % to 2.1 % under MAPPO's, and from scratch (seeds 0-5) one seed deployed 0.364 (its
+        deployed ratio drifted down over the last 40k steps, as the rest of the network learnt on, and the decayed
+        skip head no longer followed the multiplier) and the return fell from 1.8 % to 3.1 % under
+        (``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``,
         ``mappo_spread5_eps04_scratch_lrdecay_seeds0to5_pooled.md``), so it is an option, not the default. The total
         step of the skip head over the phase halves: a phase too short to reach the target at a constant rate ends
         further from it. A resumed ``learn()`` starts the decay afresh from the full rate
