@@ -23,10 +23,10 @@ against primitive steps) are logged every ``--curve-every`` steps and plotted; t
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
 torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives
 the lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01;
-LazyMAPPO's is 0); ``--skip-lr-decay`` gives them ``skip_lr_decay=True``. ``--mappo-rows RESULT.json [...]`` takes
-the MAPPO rows and curves of the seeds from earlier results of the same agents and budget (the MAPPO is
-deterministic: its rows reproduce to the last digit from run to run): with ``--scratch-only`` no MAPPO is trained;
-otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows' snapshot, and its curve there must equal the
+LazyMAPPO's is 0); ``--skip-lr-decay [F]`` gives them ``skip_lr_decay=F`` (1 without F). ``--mappo-rows
+RESULT.json [...]`` takes the MAPPO rows and curves of the seeds from earlier results of the same agents and budget
+(the MAPPO is deterministic: its rows reproduce to the last digit from run to run): with ``--scratch-only`` no MAPPO
+is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows' snapshot, and its curve there must equal the
 earlier one point for point (else the run stops: the MAPPO's code path changed, and the earlier rows are not this
 code's).
 
@@ -161,8 +161,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         per target, beside the fine-tuned one),
         ``skip_entropy_anneal`` (default None: LazyMAPPO's ``skip_ent_coef``; a float c: the lazy rows get
         ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01),
-        ``skip_lr_decay`` (default False: LazyMAPPO's default, a constant rate; True: the lazy rows get
-        ``skip_lr_decay=True``) and
+        ``skip_lr_decay`` (default 0.0: LazyMAPPO's default, a constant rate; f > 0: the lazy rows get
+        ``skip_lr_decay=f``) and
         ``earlier_mappo_curve`` (default None: the MAPPO trains the whole budget and has its row here; a curve from
         ``--mappo-rows``: the MAPPO trains to B/2 only, and the job stops there unless its curve retraces that one)
     :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
@@ -175,8 +175,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     lazy_kwargs = dict(LAZY_KWARGS)
     if job.get("skip_entropy_anneal") is not None:
         lazy_kwargs["skip_ent_coef"] = LinearSchedule(0.0, job["skip_entropy_anneal"], 1.0)
-    if job.get("skip_lr_decay", False):
-        lazy_kwargs["skip_lr_decay"] = True
+    if job.get("skip_lr_decay", 0.0):
+        lazy_kwargs["skip_lr_decay"] = job["skip_lr_decay"]
 
     def finish(name: str, target: float, model: LazyMAPPO, curve: list[dict[str, float]], seconds: float) -> None:
         row = dict(
@@ -299,9 +299,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--skip-lr-decay",
-        action="store_true",
-        help="the lazy rows anneal the skip head's learning rate (skip_lr_decay=True; LazyMAPPO's default from fa877ad "
-        "until it was turned off again, so the *_lrdecay results, run then without this flag, need it to be re-run)",
+        type=float,
+        nargs="?",
+        const=1.0,
+        default=0.0,
+        metavar="F",
+        help="the lazy rows anneal the skip head's learning rate over the last F of the constrained phase "
+        "(skip_lr_decay=F; the flag alone: 1, the whole phase, LazyMAPPO's default from fa877ad until it was turned "
+        "off again, so the *_lrdecay results, run then without this flag, need it to be re-run)",
     )
     parser.add_argument(
         "--scratch-only",

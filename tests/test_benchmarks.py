@@ -370,7 +370,7 @@ def test_pooled_mappo_runs_pair_each_lazy_seed_with_its_mappo_and_refuse_mismatc
     with pytest.raises(ValueError, match="other: its --timesteps is 250000, first's is 400000"):
         pool_rows({"first": first, "other": other_budget})
     annealed = mappo_json(command.format("5") + " --skip-lr-decay", [-50.0])
-    with pytest.raises(ValueError, match="annealed: its --skip-lr-decay is True, first's is False"):
+    with pytest.raises(ValueError, match=r"annealed: its --skip-lr-decay is 1\.0, first's is 0\.0"):
         pool_rows({"first": first, "annealed": annealed})
     with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[1\]"):
         paired_differences([row for row in rows if (row["model"], row["seed"]) != ("MAPPO", 1)])

@@ -335,7 +335,7 @@ class StopAt(BaseCallback):
         return self.num_timesteps < self.timesteps
 
 
-def test_skip_lr_decay_anneals_the_skip_heads_rate_over_each_learn_call_and_is_refused_if_not_a_bool():
+def test_skip_lr_decay_anneals_the_skip_heads_rate_over_the_last_fraction_of_each_learn_call_and_refuses_bad_values():
     model = LazyPPO(
         "MlpPolicy",
         "CartPole-v1",
@@ -355,5 +355,15 @@ def test_skip_lr_decay_anneals_the_skip_heads_rate_over_each_learn_call_and_is_r
     assert model.skip_lr_factor == pytest.approx(progress)
     assert skip_group["lr"] == pytest.approx(4e-3 * progress)
     assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
-    with pytest.raises(ValueError, match=r"skip_lr_decay must be True or False .*got 'yes'"):
-        LazyPPO("MlpPolicy", "CartPole-v1", skip_lr_decay="yes")
+    # over the last quarter only: constant half-way through, then linear to 0 at the call's end
+    model = LazyPPO("MlpPolicy", "CartPole-v1", max_skip=2, target_skip_ratio=0.5, skip_lr_decay=0.25, **SMALL)
+    assert model.skip_lr_decay == 0.25
+    model.learn(800, callback=StopAt(400))
+    assert model.skip_lr_factor == 1.0
+    for progress, factor in ((0.25, 1.0), (0.1, 0.4), (0.0, 0.0)):
+        model._current_progress_remaining = progress
+        assert model.skip_lr_factor == pytest.approx(factor)
+    assert LazyPPO("MlpPolicy", "CartPole-v1", skip_lr_decay=False).skip_lr_decay == 0.0
+    for value in ("yes", None, 2.0):
+        with pytest.raises(ValueError, match=rf"skip_lr_decay must be True, False or a float in \[0, 1\] .*got {value!r}"):
+            LazyPPO("MlpPolicy", "CartPole-v1", skip_lr_decay=value)

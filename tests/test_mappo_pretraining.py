@@ -300,14 +300,14 @@ def test_skip_lr_decay_is_saved_and_a_file_from_before_it_loads_at_a_constant_ra
     model = long_episode_model(pretrain_fraction=0.0, skip_lr_decay=False)
     model.learn(24)
     model.save(tmp_path / "off.zip")
-    assert LazyMAPPO.load(tmp_path / "off.zip", env).skip_lr_decay is False
+    assert LazyMAPPO.load(tmp_path / "off.zip", env).skip_lr_decay == 0.0
     model = long_episode_model(pretrain_fraction=0.0, skip_lr_decay=True)
     model.learn(96, callback=StopAfterRollouts(2))  # stopped part-way, where the skip head's rate is decayed
     path = tmp_path / "old.zip"
     model.save(path)
     loaded = LazyMAPPO.load(path, env)
     # the decay's start is restored with it, so the loaded skip head learns at the saved (decayed) rate
-    assert loaded.skip_lr_decay is True and loaded._skip_lr_decay_start == model._skip_lr_decay_start
+    assert loaded.skip_lr_decay == 1.0 and loaded._skip_lr_decay_start == model._skip_lr_decay_start
     assert 0.0 < loaded.skip_lr_factor == model.skip_lr_factor < 1.0
     assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [g["lr"] for g in model.policy.optimizer.param_groups]
     with zipfile.ZipFile(path) as archive:
@@ -318,10 +318,10 @@ def test_skip_lr_decay_is_saved_and_a_file_from_before_it_loads_at_a_constant_ra
     with zipfile.ZipFile(path, "w") as archive:
         for name, content in entries.items():
             archive.writestr(name, content)
-    assert LazyMAPPO.load(path, env).skip_lr_decay is False
+    assert LazyMAPPO.load(path, env).skip_lr_decay == 0.0
 
 
-@pytest.mark.parametrize("value", ["False", 1, None])
+@pytest.mark.parametrize("value", ["False", None, 1.5, -0.1, float("nan")])
 def test_a_bad_skip_lr_decay_is_refused_by_name(value):
-    with pytest.raises(ValueError, match=rf"skip_lr_decay must be True or False .*got {value!r}"):
+    with pytest.raises(ValueError, match=rf"skip_lr_decay must be True, False or a float in \[0, 1\] .*got {value!r}"):
         long_episode_model(skip_lr_decay=value)

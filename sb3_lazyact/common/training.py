@@ -250,9 +250,10 @@ class LazyAlgorithmMixin:
     _n_gradient_steps: int
     num_timesteps: int
     seed: int | None
-    # skip_lr_decay: anneal the skip head's learning rate over the constrained part of each learn() call (see
-    # skip_lr_factor); the progress remaining at which that part began (None: not begun in this call)
-    skip_lr_decay: bool = False
+    # skip_lr_decay: the last fraction of the constrained part of each learn() call over which the skip head's
+    # learning rate falls to 0 (0: a constant rate; see skip_lr_factor); the progress remaining at which that part
+    # began (None: not begun in this call)
+    skip_lr_decay: float = 0.0
     _skip_lr_decay_start: float | None = None
 
     def _init_lazy_settings(self, arguments: Mapping[str, Any]) -> None:
@@ -424,16 +425,18 @@ class LazyAlgorithmMixin:
     @property
     def skip_lr_factor(self) -> float:
         """
-        The factor of the skip head's learning rate (on top of ``skip_lr_scale``). With ``skip_lr_decay`` and a target
-        above 0, in the constrained part of a ``learn()`` call: ``progress_remaining / progress_at_its_start`` (SB3's
-        progress remaining), 1 where the constrained part starts and 0 at the call's end. Otherwise 1 (in the
-        pre-training, at target 0, without ``skip_lr_decay``).
+        The factor of the skip head's learning rate (on top of ``skip_lr_scale``). With ``skip_lr_decay = f > 0`` and
+        a target above 0, in the constrained part of a ``learn()`` call: ``min(1, progress_remaining / (f *
+        progress_at_its_start))`` (SB3's progress remaining), 1 over the first ``1 - f`` of the constrained part, then
+        falling linearly to 0 at the call's end (``f = 1``: from where the constrained part starts). Otherwise 1 (in the
+        pre-training, at target 0, at ``skip_lr_decay=0``).
         """
         start = self._skip_lr_decay_start
-        if not self.skip_lr_decay or start is None or start <= 0.0 or self.lagrangian_callback.target_skip_ratio <= 0.0:
+        fraction = float(self.skip_lr_decay)
+        if fraction <= 0.0 or start is None or start <= 0.0 or self.lagrangian_callback.target_skip_ratio <= 0.0:
             return 1.0
         progress = self._current_progress_remaining  # type: ignore[attr-defined]
-        return min(1.0, max(0.0, progress / start))
+        return min(1.0, max(0.0, progress / (fraction * start)))
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]

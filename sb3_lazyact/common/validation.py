@@ -26,19 +26,23 @@ def check_choice(name: str, value: Any, choices: Sequence[str]) -> str:
     return value
 
 
-def check_bool(name: str, value: Any, meaning: str = "") -> bool:
+def check_skip_lr_decay(value: Any) -> float:
     """
-    Check that ``value`` is a bool (numpy's too; not an int or a string such as ``"False"``).
+    Check ``skip_lr_decay``: the last fraction of the constrained phase over which the skip head's learning rate
+    falls linearly to 0, a float in ``[0, 1]``; ``False`` is 0 (a constant rate) and ``True`` is 1 (the whole phase).
+    Strings (``"False"``), None and NaN are refused.
 
-    :param name: Parameter name, used in the error message
     :param value: Value given by the user
-    :param meaning: What the switch does, added to the message in parentheses
-    :return: ``value`` as a bool
+    :return: The fraction as a float
     """
-    if not isinstance(value, bool | np.bool_):
-        note = f" ({meaning})" if meaning else ""
-        raise ValueError(f"{name} must be True or False{note}, got {value!r}")
-    return bool(value)
+    if isinstance(value, bool | np.bool_):
+        return 1.0 if value else 0.0
+    if isinstance(value, int | float | np.integer | np.floating) and 0.0 <= float(value) <= 1.0:
+        return float(value)
+    raise ValueError(
+        "skip_lr_decay must be True, False or a float in [0, 1] (the last fraction of the constrained phase over "
+        f"which the skip head's learning rate falls linearly to 0; False is 0, True is 1), got {value!r}"
+    )
 
 
 def check_int_at_least(name: str, value: Any, minimum: int, meaning: str = "") -> int:

@@ -46,13 +46,13 @@ from sb3_lazyact.common.training import (
     walk_callbacks,
 )
 from sb3_lazyact.common.validation import (
-    check_bool,
     check_choice,
     check_finite_step,
     check_int_at_least,
     check_lazy_settings,
     check_non_negative_float,
     check_ppo_arguments,
+    check_skip_lr_decay,
 )
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, composite_action_space, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
@@ -380,15 +380,16 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param lagrangian_scale: Units of alpha: ``"reward"``, ``"both"`` or ``"none"`` (see :class:`sb3_lazyact.LazyPPO`)
     :param learning_rate: Adam learning rate (a float or an SB3 schedule of the remaining progress)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (as in LazyPPO)
-    :param skip_lr_decay: Anneal the skip head's learning rate linearly over the constrained part of each
-        ``learn()`` call: times ``progress_remaining / progress_remaining_at_its_start`` (SB3's progress), 1 where the
-        constrained phase starts (the end of the pre-training, or the call's start) and 0 at the call's end; constant
-        in the pre-training and at target 0 (see
-        :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.skip_lr_factor`). Default False, a constant rate. At a
+    :param skip_lr_decay: Anneal the skip head's learning rate over the last fraction ``f`` of the constrained part
+        of each ``learn()`` call (the constrained phase starts at the end of the pre-training, or at the call's
+        start): constant over its first ``1 - f``, then falling linearly to 0 at the call's end, in SB3's progress
+        (see :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.skip_lr_factor`); constant in the pre-training
+        and at target 0. ``False`` (default) is ``f = 0``, a constant rate; ``True`` is ``f = 1``, a linear decay over
+        the whole phase; a float in ``[0, 1]`` gives ``f``. At a
         constant rate the deployed skip ratio moves by up to 0.06 in one rollout's update, also while the multiplier
         holds the band, so the policy the last update leaves is a draw from that swing (N=5 simple_spread, eps 0.4:
         between 0.35 and 0.46 over the last 60k steps of one seed). Annealed, the last updates are small: fine-tuned
-        N=5 at eps 0.4 over fourteen seeds deployed 0.411-0.466, against 0.365-0.498 at a constant rate, but its
+        N=5 at eps 0.4 over fourteen seeds with ``True`` deployed 0.411-0.466, against 0.365-0.498 at a constant rate, but its
         return fell from 0.6 % to 2.1 % under MAPPO's, and from scratch (seeds 0-5) one seed deployed 0.364 (its
         deployed ratio drifted down over the last 40k steps, as the rest of the network learnt on, and the decayed
         skip head no longer followed the multiplier) and the return fell from 1.8 % to 3.1 % under
@@ -458,7 +459,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         lagrangian_scale: str = "reward",
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
-        skip_lr_decay: bool = False,
+        skip_lr_decay: bool | float = False,
         n_steps: int | None = None,
         batch_size: int = 256,
         n_epochs: int | None = None,
@@ -540,9 +541,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
-        self.skip_lr_decay = check_bool(
-            "skip_lr_decay", skip_lr_decay, "anneal the skip head's learning rate over the constrained phase"
-        )
+        self.skip_lr_decay = check_skip_lr_decay(skip_lr_decay)
         super().__init__(policy=policy, env=None, **on_policy_arguments(locals()))  # type: ignore[arg-type]
         self._init_lazy_settings(locals())
         # fixed by the first learn() (see pretrain_fraction); the flag is that of the rollout being trained

@@ -70,12 +70,12 @@ from sb3_lazyact.common.training import (
     walk_callbacks,
 )
 from sb3_lazyact.common.validation import (
-    check_bool,
     check_choice,
     check_finite_step,
     check_int_at_least,
     check_lazy_settings,
     check_ppo_arguments,
+    check_skip_lr_decay,
 )
 from sb3_lazyact.common.wrappers import (
     LAZYACT_INFO_KEY,
@@ -235,10 +235,12 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         advantages (see :func:`sb3_lazyact.common.losses.lagrangian_advantage`)
     :param skip_lr_scale: The skip head learns with ``skip_lr_scale`` times the learning rate (its gradient carries
         a weaker signal than the action head's: the effect of a skip length shows only in later rewards)
-    :param skip_lr_decay: Anneal the skip head's learning rate linearly to 0 over each ``learn()`` call (see
+    :param skip_lr_decay: Anneal the skip head's learning rate over the last fraction ``f`` of each ``learn()``
+        call: constant over its first ``1 - f``, then falling linearly to 0 at the call's end (see
         :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.skip_lr_factor`; at target 0 it stays constant).
-        LazyMAPPO's default; off here because LazyPPO's committed benchmarks were measured at a constant rate and
-        the decay has been measured on LazyMAPPO only
+        ``False`` (default) is ``f = 0``, a constant rate, at which every committed LazyPPO benchmark was measured;
+        ``True`` is ``f = 1``; a float in ``[0, 1]`` gives ``f``. Measured on LazyMAPPO only (see
+        :class:`sb3_lazyact.LazyMAPPO`)
     :param n_steps: Decisions per env per rollout; default SB3 PPO's 2048 primitive steps converted to decisions at
         the target, ``round(2048 * (1 - eps))`` (see :func:`~sb3_lazyact.common.semi_mdp.decisions_at_target`), so
         that at eps 0 a LazyPPO collects the rollouts of SB3's default PPO
@@ -299,7 +301,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         factored_policy_loss: bool = True,
         lagrangian_scale: str = "reward",
         skip_lr_scale: float = 1.0,
-        skip_lr_decay: bool = False,
+        skip_lr_decay: bool | float = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -318,9 +320,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
-        self.skip_lr_decay = check_bool(
-            "skip_lr_decay", skip_lr_decay, "anneal the skip head's learning rate over each learn() call"
-        )
+        self.skip_lr_decay = check_skip_lr_decay(skip_lr_decay)
         check_ppo_arguments(
             learning_rate=learning_rate,
             n_epochs=n_epochs,
