@@ -394,7 +394,10 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         deployed ratio drifted down over the last 40k steps, as the rest of the network learnt on, and the decayed
         skip head no longer followed the multiplier) and the return fell from 1.8 % to 3.1 % under
         (``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``,
-        ``mappo_spread5_eps04_scratch_lrdecay_seeds0to5_pooled.md``), so it is an option, not the default. The total
+        ``mappo_spread5_eps04_scratch_lrdecay_seeds0to5_pooled.md``), so it is an option, not the default. Over the
+        last fifth only (``0.2``) the same fine-tuned seeds deployed 0.396-0.460 at -0.5 % (the constant rate's
+        return; ``mappo_spread5_eps04_finetuned_lrdecay02_pooled.md``); the other cells are not yet re-run with it.
+        The total
         step of the skip head over the phase halves: a phase too short to reach the target at a constant rate ends
         further from it. A resumed ``learn()`` starts the decay afresh from the full rate
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
