@@ -26,9 +26,9 @@ the lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo`
 LazyMAPPO's is 0); ``--skip-lr-decay [F]`` gives them ``skip_lr_decay=F`` (1 without F). ``--mappo-rows
 RESULT.json [...]`` takes the MAPPO rows and curves of the seeds from earlier results of the same agents and budget
 (the MAPPO is deterministic: its rows reproduce to the last digit from run to run): with ``--scratch-only`` no MAPPO
-is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows' snapshot, and its curve there must equal the
-earlier one point for point (else the run stops: the MAPPO's code path changed, and the earlier rows are not this
-code's).
+is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows' snapshot, and its curve there must
+equal the earlier one point for point (else the run stops: the MAPPO's code path changed, and the earlier rows are
+not this code's).
 
     python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --targets 0.2 0.4 --timesteps 400000 --jobs 3
     python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --targets 0.2 0.4 --timesteps 250000 --jobs 2

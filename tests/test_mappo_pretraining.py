@@ -11,6 +11,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_lazyact import LazyMAPPO
 from sb3_lazyact.common.semi_mdp import rollout_without_skipping
+from tests.test_lazy_ppo import StopAt
 from tests.test_mappo import TargetMatchEnv, force_skip, make_model
 
 
@@ -245,21 +246,6 @@ class LearningRateLog(BaseCallback):
         self.rows.append((model._in_pretraining(), model._current_progress_remaining, other, skip))
 
 
-class StopAfterRollouts(BaseCallback):
-    """Stop ``learn()`` at the first step of the rollout after ``n_rollouts`` were trained."""
-
-    def __init__(self, n_rollouts: int) -> None:
-        super().__init__()
-        self.n_rollouts = n_rollouts
-        self.n_started = 0
-
-    def _on_rollout_start(self) -> None:
-        self.n_started += 1
-
-    def _on_step(self) -> bool:
-        return self.n_started <= self.n_rollouts
-
-
 def test_the_skip_heads_learning_rate_falls_linearly_to_zero_over_the_constrained_phase_of_each_learn_call():
     assert not long_episode_model().skip_lr_decay  # off by default: LazyMAPPO's skip head learns at a constant rate
     model = long_episode_model(pretrain_fraction=0.25, learning_rate=1e-3, skip_lr_scale=2.0, skip_lr_decay=True)
@@ -302,7 +288,7 @@ def test_skip_lr_decay_is_saved_and_a_file_from_before_it_loads_at_a_constant_ra
     model.save(tmp_path / "off.zip")
     assert LazyMAPPO.load(tmp_path / "off.zip", env).skip_lr_decay == 0.0
     model = long_episode_model(pretrain_fraction=0.0, skip_lr_decay=True)
-    model.learn(96, callback=StopAfterRollouts(2))  # stopped part-way, where the skip head's rate is decayed
+    model.learn(96, callback=StopAt(48))  # stopped part-way, where the skip head's rate is decayed
     path = tmp_path / "old.zip"
     model.save(path)
     loaded = LazyMAPPO.load(path, env)

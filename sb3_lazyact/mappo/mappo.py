@@ -397,9 +397,9 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         ``mappo_spread5_eps04_scratch_lrdecay_seeds0to5_pooled.md``), so it is an option, not the default. Over the
         last fifth only (``0.2``) the same fine-tuned seeds deployed 0.396-0.460 at -0.5 % (the constant rate's
         return; ``mappo_spread5_eps04_finetuned_lrdecay02_pooled.md``); the other cells are not yet re-run with it.
-        The total
-        step of the skip head over the phase halves: a phase too short to reach the target at a constant rate ends
-        further from it. A resumed ``learn()`` starts the decay afresh from the full rate
+        The total step of the skip head over the phase shrinks by ``f / 2`` of it (halves with ``True``): a phase
+        too short to reach the target at a constant rate ends further from it. A resumed ``learn()`` starts the
+        decay afresh from the full rate
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
         converted to decisions at the target, ``max(1, round(128 * (1 - eps)))`` (see
         :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`, the rule of LazyPPO's default), so that a rollout
