@@ -23,9 +23,9 @@ against primitive steps) are logged every ``--curve-every`` steps and plotted; t
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
 torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives
 the lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01;
-LazyMAPPO's is 0); ``--skip-lr-decay [F]`` gives them ``skip_lr_decay=F`` (1 without F). ``--mappo-rows
-RESULT.json [...]`` takes the MAPPO rows and curves of the seeds from earlier results of the same agents and budget
-(the MAPPO is deterministic: its rows reproduce to the last digit from run to run): with ``--scratch-only`` no MAPPO
+LazyMAPPO's is 0); ``--skip-lr-decay [F]`` gives them ``skip_lr_decay=F`` (1 without F; without the flag
+LazyMAPPO's default, which the result records). ``--mappo-rows RESULT.json [...]`` takes the MAPPO rows and
+curves of the seeds from earlier results of the same agents and budget (the MAPPO is deterministic: its rows reproduce to the last digit from run to run): with ``--scratch-only`` no MAPPO
 is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows' snapshot, and its curve there must
 equal the earlier one point for point (else the run stops: the MAPPO's code path changed, and the earlier rows are
 not this code's).
@@ -36,6 +36,7 @@ not this code's).
 
 import argparse
 import ast
+import inspect
 import json
 import multiprocessing
 import shlex
@@ -53,6 +54,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from benchmarks.common import RESULTS_DIR, write_results
 from sb3_lazyact import LazyMAPPO
 from sb3_lazyact.common.semi_mdp import decisions_per_rollout, epochs_at_target
+from sb3_lazyact.common.validation import check_skip_lr_decay
 from sb3_lazyact.mappo import evaluate_lazy_mappo, plot_decision_grid
 
 # The MAPPO's settings; n_steps is its rollout in primitive steps per agent (one decision each), converted to
@@ -161,8 +163,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         per target, beside the fine-tuned one),
         ``skip_entropy_anneal`` (default None: LazyMAPPO's ``skip_ent_coef``; a float c: the lazy rows get
         ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01),
-        ``skip_lr_decay`` (default 0.0: LazyMAPPO's default, a constant rate; f > 0: the lazy rows get
-        ``skip_lr_decay=f``) and
+        ``skip_lr_decay`` (default None: LazyMAPPO's default; a float f: the lazy rows get ``skip_lr_decay=f``) and
         ``earlier_mappo_curve`` (default None: the MAPPO trains the whole budget and has its row here; a curve from
         ``--mappo-rows``: the MAPPO trains to B/2 only, and the job stops there unless its curve retraces that one)
     :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
@@ -175,7 +176,7 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     lazy_kwargs = dict(LAZY_KWARGS)
     if job.get("skip_entropy_anneal") is not None:
         lazy_kwargs["skip_ent_coef"] = LinearSchedule(0.0, job["skip_entropy_anneal"], 1.0)
-    if job.get("skip_lr_decay", 0.0):
+    if job.get("skip_lr_decay") is not None:
         lazy_kwargs["skip_lr_decay"] = job["skip_lr_decay"]
 
     def finish(name: str, target: float, model: LazyMAPPO, curve: list[dict[str, float]], seconds: float) -> None:
@@ -302,11 +303,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         nargs="?",
         const=1.0,
-        default=0.0,
+        default=None,
         metavar="F",
         help="the lazy rows anneal the skip head's learning rate over the last F of the constrained phase "
-        "(skip_lr_decay=F; the flag alone: 1, the whole phase, LazyMAPPO's default from fa877ad until it was turned "
-        "off again, so the *_lrdecay results, run then without this flag, need it to be re-run)",
+        "(skip_lr_decay=F; the flag alone: 1, the whole phase; default: LazyMAPPO's, which the result records). "
+        "A result whose command lacks the flag ran at LazyMAPPO's default of its time, which its JSON records "
+        "from commit 6c05c3c on; before that, the *_lrdecay results ran at 1 (LazyMAPPO's default from fa877ad "
+        "to 6c05c3c) and every other at 0",
     )
     parser.add_argument(
         "--scratch-only",
@@ -332,7 +335,10 @@ def result_arguments(raw: dict[str, Any]) -> argparse.Namespace:
     :return: The command line that wrote it, parsed (the parser's defaults where the command does not say)
     """
     words = shlex.split(raw["command"])
-    return build_parser().parse_args(words[words.index("benchmarks.mappo_benchmark") + 1 :])
+    args = build_parser().parse_args(words[words.index("benchmarks.mappo_benchmark") + 1 :])
+    if args.skip_lr_decay is None:  # LazyMAPPO's default when it ran, recorded in the result (see --skip-lr-decay)
+        args.skip_lr_decay = float(raw.get("skip_lr_decay") or 0.0)
+    return args
 
 
 def earlier_mappo_rows(
@@ -400,6 +406,8 @@ def main() -> None:
     mappo_rows, mappo_curves = earlier_mappo_rows(args.mappo_rows, args) if args.mappo_rows else ([], [])
     overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
     name = args.name or f"mappo_spread{args.agents}"
+    if args.skip_lr_decay is None:  # LazyMAPPO's default, recorded so that the result says what ran
+        args.skip_lr_decay = check_skip_lr_decay(inspect.signature(LazyMAPPO).parameters["skip_lr_decay"].default)
     jobs = [
         dict(
             seed=seed,

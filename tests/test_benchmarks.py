@@ -372,6 +372,14 @@ def test_pooled_mappo_runs_pair_each_lazy_seed_with_its_mappo_and_refuse_mismatc
     annealed = mappo_json(command.format("5") + " --skip-lr-decay", [-50.0])
     with pytest.raises(ValueError, match=r"annealed: its --skip-lr-decay is 1\.0, first's is 0\.0"):
         pool_rows({"first": first, "annealed": annealed})
+    # a command without the flag ran at LazyMAPPO's default of its time, which the result records: a run at the
+    # default of 0.2 pools with one that named 0.2, not with one that recorded the constant rate
+    at_default = {**mappo_json(command.format("0"), [-50.0]), "skip_lr_decay": 0.2}
+    named = mappo_json(command.format("0 1") + " --skip-lr-decay 0.2", [-50.0, -52.0])
+    rows, settings = pool_rows({"at_default": at_default, "named": named})
+    assert len(rows) == 4 and settings["skip_lr_decay"] == 0.2
+    with pytest.raises(ValueError, match=r"at_default: its --skip-lr-decay is 0\.2, first's is 0\.0"):
+        pool_rows({"first": {**first, "skip_lr_decay": 0.0}, "at_default": at_default})
     with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[1\]"):
         paired_differences([row for row in rows if (row["model"], row["seed"]) != ("MAPPO", 1)])
 
