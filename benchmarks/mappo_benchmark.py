@@ -21,14 +21,14 @@ Each model is evaluated on the raw env with per-agent action queues (``evaluate_
 50 stochastic). Training curves (training episode return, training skip ratio and alpha
 against primitive steps) are logged every ``--curve-every`` steps and plotted; the first seed's LazyMAPPO at the
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
-torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives
-the lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01;
-LazyMAPPO's is 0); ``--skip-lr-decay [F]`` gives them ``skip_lr_decay=F`` (1 without F; without the flag
-LazyMAPPO's default, which the result records). ``--mappo-rows RESULT.json [...]`` takes the MAPPO rows and
-curves of the seeds from earlier results of the same agents and budget (the MAPPO is deterministic: its rows reproduce to the last digit from run to run): with ``--scratch-only`` no MAPPO
-is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned rows' snapshot, and its curve there must
-equal the earlier one point for point (else the run stops: the MAPPO's code path changed, and the earlier rows are
-not this code's).
+torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives the
+lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01; LazyMAPPO's is
+0); ``--skip-lr-decay [F]`` gives them ``skip_lr_decay=F`` (1 without F; without the flag LazyMAPPO's default, which
+the result records). ``--mappo-rows RESULT.json [...]`` takes the MAPPO rows and curves of the seeds from earlier
+results of the same agents and budget (the MAPPO is deterministic: its rows reproduce to the last digit from run to
+run): with ``--scratch-only`` no MAPPO is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned
+rows' snapshot, and its curve there must equal the earlier one point for point (else the run stops: the MAPPO's code
+path changed, and the earlier rows are not this code's).
 
     python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --targets 0.2 0.4 --timesteps 400000 --jobs 3
     python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --targets 0.2 0.4 --timesteps 250000 --jobs 2
