@@ -394,15 +394,14 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         deployed ratio drifted down over the last 40k steps, as the rest of the network learnt on, and the decayed
         skip head no longer followed the multiplier) and the return fell from 1.8 % to 3.1 % under
         (``benchmarks/results/mappo_spread5_eps04_finetuned_lrdecay_pooled.md``,
-        ``mappo_spread5_eps04_scratch_lrdecay_seeds0to5_pooled.md``), so it is an option, not the default. Over the
-        last fifth only (``0.2``) the same fine-tuned seeds deployed 0.396-0.460 at -0.5 % (the constant rate's
-        return; ``mappo_spread5_eps04_finetuned_lrdecay02_pooled.md``) and from scratch 0.393-0.456 at +0.4 %, but on
-        N=3 at eps 0.4 from scratch six of seven seeds deployed less than at a constant rate (by 0.019 on average)
-        and one fell under the band at 0.369 (``mappo_spread3_eps04_lrdecay02_seeds4to10_pooled.md``), so it is an
-        option.
-        The total step of the skip head over the phase shrinks by ``f / 2`` of it (halves with ``True``): a phase
-        too short to reach the target at a constant rate ends further from it. A resumed ``learn()`` starts the
-        decay afresh from the full rate
+        ``mappo_spread5_eps04_scratch_lrdecay_seeds0to5_pooled.md``). Over the last fifth only (``0.2``) the same
+        fine-tuned seeds deployed 0.396-0.460 at -0.5 % (the constant rate's return;
+        ``mappo_spread5_eps04_finetuned_lrdecay02_pooled.md``) and from scratch 0.393-0.456 at +0.4 %, but on N=3 at
+        eps 0.4 from scratch six of seven seeds deployed less than at a constant rate (by 0.019 on average) and one
+        fell under the band at 0.369 (``mappo_spread3_eps04_lrdecay02_seeds4to10_pooled.md``); so either is an option,
+        not the default. The total step of the skip head over the phase shrinks by ``f / 2`` of it (halves with
+        ``True``): a phase too short to reach the target at a constant rate ends further from it. A resumed
+        ``learn()`` starts the decay afresh from the full rate
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
         converted to decisions at the target, ``max(1, round(128 * (1 - eps)))`` (see
         :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`, the rule of LazyPPO's default), so that a rollout
