@@ -23,12 +23,12 @@ against primitive steps) are logged every ``--curve-every`` steps and plotted; t
 highest target gives the decision-grid PNG (the paper's Fig 9). Seeds run in parallel processes (``--jobs``),
 torch with one thread each. ``--no-scratch`` leaves out the from-scratch rows; ``--skip-entropy-anneal C`` gives the
 lazy rows ``skip_ent_coef=LinearSchedule(0.0, C, 1.0)`` (``LazyPPO.from_ppo``'s default has C = -0.01; LazyMAPPO's is
-0); ``--skip-lr-decay [F]`` gives them ``skip_lr_decay=F`` (1 without F; without the flag LazyMAPPO's default, which
-the result records). ``--mappo-rows RESULT.json [...]`` takes the MAPPO rows and curves of the seeds from earlier
-results of the same agents and budget (the MAPPO is deterministic: its rows reproduce to the last digit from run to
-run): with ``--scratch-only`` no MAPPO is trained; otherwise the MAPPO is trained to B/2 only, for the fine-tuned
-rows' snapshot, and its curve there must equal the earlier one point for point (else the run stops: the MAPPO's code
-path changed, and the earlier rows are not this code's).
+0); ``--skip-lr-decay [F]`` gives them ``skip_lr_decay=F`` and ``--lr-decay [F]`` ``lr_decay=F`` (1 without F; without
+the flag LazyMAPPO's default, which the result records). ``--mappo-rows RESULT.json [...]`` takes the MAPPO rows and
+curves of the seeds from earlier results of the same agents and budget (the MAPPO is deterministic: its rows
+reproduce to the last digit from run to run): with ``--scratch-only`` no MAPPO is trained; otherwise the MAPPO is
+trained to B/2 only, for the fine-tuned rows' snapshot, and its curve there must equal the earlier one point for
+point (else the run stops: the MAPPO's code path changed, and the earlier rows are not this code's).
 
     python -m benchmarks.mappo_benchmark --agents 3 --seeds 0 1 2 --targets 0.2 0.4 --timesteps 400000 --jobs 3
     python -m benchmarks.mappo_benchmark --agents 5 --seeds 0 1 --targets 0.2 0.4 --timesteps 250000 --jobs 2
@@ -54,7 +54,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from benchmarks.common import RESULTS_DIR, write_results
 from sb3_lazyact import LazyMAPPO
 from sb3_lazyact.common.semi_mdp import decisions_per_rollout, epochs_at_target
-from sb3_lazyact.common.validation import check_skip_lr_decay
+from sb3_lazyact.common.validation import check_lr_decay
 from sb3_lazyact.mappo import evaluate_lazy_mappo, plot_decision_grid
 
 # The MAPPO's settings; n_steps is its rollout in primitive steps per agent (one decision each), converted to
@@ -70,6 +70,8 @@ TRAIN_KWARGS: dict[str, Any] = dict(
 # the lazy rows set K only: the skip head and the multiplier are LazyMAPPO's defaults (LazyPPO's rule)
 LAZY_KWARGS: dict[str, Any] = dict(max_skip=2)
 DET_EPISODES, STOCH_EPISODES = 100, 50
+# LazyMAPPO's learning-rate decays the command can set (--skip-lr-decay, --lr-decay); the result records each value
+DECAY_ARGUMENTS = ("skip_lr_decay", "lr_decay")
 
 
 class SpreadFactory:
@@ -163,7 +165,8 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
         per target, beside the fine-tuned one),
         ``skip_entropy_anneal`` (default None: LazyMAPPO's ``skip_ent_coef``; a float c: the lazy rows get
         ``LinearSchedule(0.0, c, 1.0)``, the schedule ``LazyPPO.from_ppo`` defaults to with c = -0.01),
-        ``skip_lr_decay`` (default None: LazyMAPPO's default; a float f: the lazy rows get ``skip_lr_decay=f``) and
+        ``skip_lr_decay`` and ``lr_decay`` (default None: LazyMAPPO's default; a float f: the lazy rows get
+        ``skip_lr_decay=f`` / ``lr_decay=f``) and
         ``earlier_mappo_curve`` (default None: the MAPPO trains the whole budget and has its row here; a curve from
         ``--mappo-rows``: the MAPPO trains to B/2 only, and the job stops there unless its curve retraces that one)
     :return: ``rows`` (one per model), ``curves`` (per model) and the decision grid of the highest target
@@ -176,8 +179,9 @@ def run_seed(job: dict[str, Any]) -> dict[str, Any]:
     lazy_kwargs = dict(LAZY_KWARGS)
     if job.get("skip_entropy_anneal") is not None:
         lazy_kwargs["skip_ent_coef"] = LinearSchedule(0.0, job["skip_entropy_anneal"], 1.0)
-    if job.get("skip_lr_decay") is not None:
-        lazy_kwargs["skip_lr_decay"] = job["skip_lr_decay"]
+    for decay in DECAY_ARGUMENTS:
+        if job.get(decay) is not None:
+            lazy_kwargs[decay] = job[decay]
 
     def finish(name: str, target: float, model: LazyMAPPO, curve: list[dict[str, float]], seconds: float) -> None:
         row = dict(
@@ -312,6 +316,17 @@ def build_parser() -> argparse.ArgumentParser:
         "to 6c05c3c) and every other at 0",
     )
     parser.add_argument(
+        "--lr-decay",
+        type=float,
+        nargs="?",
+        const=1.0,
+        default=None,
+        metavar="F",
+        help="the lazy rows anneal the learning rate of every parameter over the last F of the constrained phase "
+        "(lr_decay=F; the flag alone: 1; default: LazyMAPPO's, which the result records; a result that records "
+        "none ran at 0)",
+    )
+    parser.add_argument(
         "--scratch-only",
         action="store_true",
         help="train the rows from scratch alone, the MAPPO rows taken from --mappo-rows",
@@ -336,8 +351,9 @@ def result_arguments(raw: dict[str, Any]) -> argparse.Namespace:
     """
     words = shlex.split(raw["command"])
     args = build_parser().parse_args(words[words.index("benchmarks.mappo_benchmark") + 1 :])
-    if args.skip_lr_decay is None:  # LazyMAPPO's default when it ran, recorded in the result (see --skip-lr-decay)
-        args.skip_lr_decay = float(raw.get("skip_lr_decay") or 0.0)
+    for decay in DECAY_ARGUMENTS:  # LazyMAPPO's default when it ran, recorded in the result (see --skip-lr-decay)
+        if getattr(args, decay) is None:
+            setattr(args, decay, float(raw.get(decay) or 0.0))
     return args
 
 
@@ -406,8 +422,9 @@ def main() -> None:
     mappo_rows, mappo_curves = earlier_mappo_rows(args.mappo_rows, args) if args.mappo_rows else ([], [])
     overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
     name = args.name or f"mappo_spread{args.agents}"
-    if args.skip_lr_decay is None:  # LazyMAPPO's default, recorded so that the result says what ran
-        args.skip_lr_decay = check_skip_lr_decay(inspect.signature(LazyMAPPO).parameters["skip_lr_decay"].default)
+    for decay in DECAY_ARGUMENTS:  # LazyMAPPO's default, recorded so that the result says what ran
+        if getattr(args, decay) is None:
+            setattr(args, decay, check_lr_decay(decay, inspect.signature(LazyMAPPO).parameters[decay].default))
     jobs = [
         dict(
             seed=seed,
@@ -420,6 +437,7 @@ def main() -> None:
             scratch=not args.no_scratch,
             skip_entropy_anneal=args.skip_entropy_anneal,
             skip_lr_decay=args.skip_lr_decay,
+            lr_decay=args.lr_decay,
             scratch_only=args.scratch_only,
             earlier_mappo_curve=mappo_curves[index] if mappo_curves and not args.scratch_only else None,
         )
@@ -459,6 +477,7 @@ def main() -> None:
         "lazy_kwargs": LAZY_KWARGS,
         "skip_entropy_anneal": args.skip_entropy_anneal,
         "skip_lr_decay": args.skip_lr_decay,
+        "lr_decay": args.lr_decay,
         "mappo_rows_from": None if args.mappo_rows is None else [str(path) for path in args.mappo_rows],
     }
     md_path, _ = write_results(name, markdown, raw)

@@ -34,7 +34,7 @@ from benchmarks.common import write_results
 from benchmarks.compare_runs import NOISE_FACTOR  # the interval reported is the mean difference +- this many SE
 from benchmarks.constraint_defaults import BAND_ABOVE, BAND_BELOW  # the deployed skip ratio's band (issue 13)
 
-SETTINGS = ("agents", "timesteps", "set", "det_episodes", "skip_entropy_anneal", "skip_lr_decay")
+SETTINGS = ("agents", "timesteps", "set", "det_episodes", "skip_entropy_anneal", "skip_lr_decay", "lr_decay")
 
 
 def pool_rows(raws: dict[str, dict[str, Any]], models: list[str] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:

@@ -380,6 +380,12 @@ def test_pooled_mappo_runs_pair_each_lazy_seed_with_its_mappo_and_refuse_mismatc
     assert len(rows) == 4 and settings["skip_lr_decay"] == 0.2
     with pytest.raises(ValueError, match=r"at_default: its --skip-lr-decay is 0\.2, first's is 0\.0"):
         pool_rows({"first": {**first, "skip_lr_decay": 0.0}, "at_default": at_default})
+    # the whole network's decay likewise: a result that records none ran at 0
+    whole = mappo_json(command.format("5") + " --lr-decay 0.2", [-50.0])
+    with pytest.raises(ValueError, match=r"whole: its --lr-decay is 0\.2, first's is 0\.0"):
+        pool_rows({"first": first, "whole": whole})
+    recorded = {**mappo_json(command.format("0"), [-50.0]), "lr_decay": 0.2}
+    assert pool_rows({"whole": whole, "recorded": recorded})[1]["lr_decay"] == 0.2
     with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[1\]"):
         paired_differences([row for row in rows if (row["model"], row["seed"]) != ("MAPPO", 1)])
 

@@ -311,3 +311,46 @@ def test_skip_lr_decay_is_saved_and_a_file_from_before_it_loads_at_a_constant_ra
 def test_a_bad_skip_lr_decay_is_refused_by_name(value):
     with pytest.raises(ValueError, match=rf"skip_lr_decay must be True, False or a float in \[0, 1\] .*got {value!r}"):
         long_episode_model(skip_lr_decay=value)
+
+
+def test_lr_decay_anneals_every_groups_rate_over_the_last_fraction_and_multiplies_with_skip_lr_decay():
+    assert long_episode_model().lr_decay == 0.0  # off by default
+    model = long_episode_model(pretrain_fraction=0.25, learning_rate=1e-3, skip_lr_scale=2.0, lr_decay=0.5, skip_lr_decay=True)
+    log = LearningRateLog()
+    model.learn(480, callback=log)
+    pretraining = [row for row in log.rows[1:] if row[0]]
+    constrained = [row for row in log.rows[1:] if not row[0]]
+    assert pretraining and len(constrained) >= 10
+    # the pre-training is the MAPPO's: full rates
+    assert all(other == pytest.approx(1e-3) and skip == pytest.approx(2e-3) for _, _, other, skip in pretraining)
+    start = model._skip_lr_decay_start
+    for _, progress, other, skip in constrained:
+        factor = min(1.0, progress / (0.5 * start))  # constant over the first half of the constrained part
+        assert other == pytest.approx(1e-3 * factor)
+        assert skip == pytest.approx(2e-3 * factor * progress / start)  # the two decays multiply on the skip head
+    assert constrained[0][2] == pytest.approx(1e-3) and constrained[-1][2] < 0.3 * 1e-3
+    model.train()  # the last train(), at progress 0
+    assert [group["lr"] for group in model.policy.optimizer.param_groups] == pytest.approx([0.0, 0.0])
+
+
+def test_lr_decay_is_saved_a_file_from_before_it_loads_without_it_and_bad_values_are_refused(tmp_path):
+    env = lambda: TargetMatchEnv(die_agent=None, max_steps=100)  # noqa: E731
+    model = long_episode_model(pretrain_fraction=0.0, lr_decay=True)
+    model.learn(96, callback=StopAt(48))
+    path = tmp_path / "decayed.zip"
+    model.save(path)
+    loaded = LazyMAPPO.load(path, env)
+    assert loaded.lr_decay == 1.0 and 0.0 < loaded.lr_factor == model.lr_factor < 1.0
+    assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [g["lr"] for g in model.policy.optimizer.param_groups]
+    with zipfile.ZipFile(path) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    del data["lr_decay"]
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)
+    assert LazyMAPPO.load(path, env).lr_decay == 0.0
+    for value in ("True", None, 2.0, float("nan")):
+        with pytest.raises(ValueError, match=rf"lr_decay must be True, False or a float in \[0, 1\] .*got {value!r}"):
+            long_episode_model(lr_decay=value)

@@ -250,10 +250,11 @@ class LazyAlgorithmMixin:
     _n_gradient_steps: int
     num_timesteps: int
     seed: int | None
-    # skip_lr_decay: the last fraction of the constrained part of each learn() call over which the skip head's
-    # learning rate falls to 0 (0: a constant rate; see skip_lr_factor); the progress remaining at which that part
-    # began (None: not begun in this call)
+    # skip_lr_decay / lr_decay: the last fraction of the constrained part of each learn() call over which the skip
+    # head's / every parameter's learning rate falls to 0 (0: a constant rate; see skip_lr_factor and lr_factor); the
+    # progress remaining at which that part began (None: not begun in this call; the name is that of the saved state)
     skip_lr_decay: float = 0.0
+    lr_decay: float = 0.0
     _skip_lr_decay_start: float | None = None
 
     def _init_lazy_settings(self, arguments: Mapping[str, Any]) -> None:
@@ -397,10 +398,10 @@ class LazyAlgorithmMixin:
 
     def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
         """
-        Set the scheduled learning rate, times ``skip_lr_scale`` and :attr:`skip_lr_factor` for the skip head's
-        parameter group.
+        Set the scheduled learning rate times :attr:`lr_factor`, times ``skip_lr_scale`` and :attr:`skip_lr_factor`
+        as well for the skip head's parameter group.
         """
-        learning_rate = self.lr_schedule(self._current_progress_remaining)  # type: ignore[attr-defined]
+        learning_rate = self.lr_schedule(self._current_progress_remaining) * self.lr_factor  # type: ignore[attr-defined]
         skip_lr_factor = self.skip_lr_factor
         self.logger.record("train/learning_rate", learning_rate)  # type: ignore[attr-defined]
         if self.skip_lr_decay:
@@ -414,29 +415,45 @@ class LazyAlgorithmMixin:
 
     def _start_skip_lr_decay(self) -> None:
         """
-        Begin the decay of the skip head's learning rate (``skip_lr_decay``) here: at SB3's progress remaining now,
-        ``1 - num_timesteps / total`` of this ``learn()`` call, the factor is 1, and it falls linearly to 0 at the
-        call's end (see :attr:`skip_lr_factor`). Called at the start of each ``learn()`` call that trains constrained
+        Begin the constrained part of this ``learn()`` call, over whose end the learning rates decay (``skip_lr_decay``,
+        ``lr_decay``), here: at SB3's progress remaining now, ``1 - num_timesteps / total`` of the call (see
+        :meth:`_constrained_decay_factor`). Called at the start of each ``learn()`` call that trains constrained
         from its first step, and at the end of the pre-training.
         """
         total_timesteps = self._total_timesteps  # type: ignore[attr-defined]
         self._skip_lr_decay_start = 1.0 - self.num_timesteps / total_timesteps if total_timesteps > 0 else 1.0
 
-    @property
-    def skip_lr_factor(self) -> float:
+    def _constrained_decay_factor(self, fraction: float) -> float:
         """
-        The factor of the skip head's learning rate (on top of ``skip_lr_scale``). With ``skip_lr_decay = f > 0`` and
-        a target above 0, in the constrained part of a ``learn()`` call: ``min(1, progress_remaining / (f *
-        progress_at_its_start))`` (SB3's progress remaining), 1 over the first ``1 - f`` of the constrained part, then
-        falling linearly to 0 at the call's end (``f = 1``: from where the constrained part starts). Otherwise 1 (in the
-        pre-training, at target 0, at ``skip_lr_decay=0``).
+        The factor of a learning rate annealed over the last ``fraction`` ``f`` of the constrained part of a
+        ``learn()`` call: ``min(1, progress_remaining / (f * progress_at_its_start))`` (SB3's progress remaining), 1
+        over the first ``1 - f`` of the constrained part, then falling linearly to 0 at the call's end (``f = 1``: from
+        where the constrained part starts). 1 in the pre-training, at target 0 and at ``f = 0``.
+
+        :param fraction: ``f``
+        :return: The factor, in ``[0, 1]``
         """
         start = self._skip_lr_decay_start
-        fraction = float(self.skip_lr_decay)
         if fraction <= 0.0 or start is None or start <= 0.0 or self.lagrangian_callback.target_skip_ratio <= 0.0:
             return 1.0
         progress = self._current_progress_remaining  # type: ignore[attr-defined]
         return min(1.0, max(0.0, progress / (fraction * start)))
+
+    @property
+    def skip_lr_factor(self) -> float:
+        """
+        The factor of the skip head's learning rate (on top of ``skip_lr_scale`` and :attr:`lr_factor`):
+        :meth:`_constrained_decay_factor` of ``skip_lr_decay``.
+        """
+        return self._constrained_decay_factor(float(self.skip_lr_decay))
+
+    @property
+    def lr_factor(self) -> float:
+        """
+        The factor of every parameter group's learning rate (on top of the ``learning_rate`` schedule):
+        :meth:`_constrained_decay_factor` of ``lr_decay``.
+        """
+        return self._constrained_decay_factor(float(self.lr_decay))
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]

@@ -50,6 +50,7 @@ from sb3_lazyact.common.validation import (
     check_finite_step,
     check_int_at_least,
     check_lazy_settings,
+    check_lr_decay,
     check_non_negative_float,
     check_ppo_arguments,
     check_skip_lr_decay,
@@ -402,6 +403,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         not the default. The total step of the skip head over the phase shrinks by ``f / 2`` of it (halves with
         ``True``): a phase too short to reach the target at a constant rate ends further from it. A resumed
         ``learn()`` starts the decay afresh from the full rate
+    :param lr_decay: Anneal the learning rate of every parameter (on top of the ``learning_rate`` schedule) over the
+        last fraction ``f`` of the constrained part of each ``learn()`` call, as ``skip_lr_decay`` anneals the skip
+        head's alone (see :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.lr_factor`; the two factors
+        multiply): the whole network's last updates are small, so the deployed skip ratio does not drift while the
+        multiplier can no longer move it. ``False`` (default) is ``f = 0``; ``True`` is ``f = 1``
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
         converted to decisions at the target, ``max(1, round(128 * (1 - eps)))`` (see
         :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`, the rule of LazyPPO's default), so that a rollout
@@ -465,6 +471,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
         skip_lr_decay: bool | float = False,
+        lr_decay: bool | float = False,
         n_steps: int | None = None,
         batch_size: int = 256,
         n_epochs: int | None = None,
@@ -547,6 +554,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
         self.skip_lr_decay = check_skip_lr_decay(skip_lr_decay)
+        self.lr_decay = check_lr_decay("lr_decay", lr_decay, "the learning rate of every parameter")
         super().__init__(policy=policy, env=None, **on_policy_arguments(locals()))  # type: ignore[arg-type]
         self._init_lazy_settings(locals())
         # fixed by the first learn() (see pretrain_fraction); the flag is that of the rollout being trained
@@ -1389,6 +1397,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             arguments["pretrain_fraction"] = 0.0
         if "skip_lr_decay" not in data:  # saved before the decay existed: its skip head learnt at a constant rate
             arguments["skip_lr_decay"] = False
+        if "lr_decay" not in data:  # saved before lr_decay existed: it learnt at the rate of its schedule
+            arguments["lr_decay"] = False
         arguments.update(kwargs)
         model = cls(policy_class, env_fn, device=device, _init_setup_model=False, **arguments)  # type: ignore[arg-type]
         saved, current = data.get("env_signature"), model.env_signature
@@ -1408,7 +1418,11 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             model.policy.optimizer.param_groups, (1.0, model.skip_lr_scale), (False, True), strict=True
         ):
             group["lr_scale"], group["skip_head"] = lr_scale, skip_head
-        set_learning_rate(model.policy.optimizer, model.lr_schedule(model._current_progress_remaining), model.skip_lr_factor)
+        set_learning_rate(
+            model.policy.optimizer,
+            model.lr_schedule(model._current_progress_remaining) * model.lr_factor,
+            model.skip_lr_factor,
+        )
         restore_multiplier_state(
             model.lagrangian_callback,
             saved_state,

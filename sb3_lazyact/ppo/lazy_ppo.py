@@ -74,6 +74,7 @@ from sb3_lazyact.common.validation import (
     check_finite_step,
     check_int_at_least,
     check_lazy_settings,
+    check_lr_decay,
     check_ppo_arguments,
     check_skip_lr_decay,
 )
@@ -241,6 +242,10 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         ``False`` (default) is ``f = 0``, a constant rate, at which every committed LazyPPO benchmark was measured;
         ``True`` is ``f = 1``; a float in ``[0, 1]`` gives ``f``. Measured on LazyMAPPO only (see
         :class:`sb3_lazyact.LazyMAPPO`)
+    :param lr_decay: Anneal the learning rate of every parameter (on top of the ``learning_rate`` schedule) over the
+        last fraction ``f`` of each ``learn()`` call, as ``skip_lr_decay`` anneals the skip head's (see
+        :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.lr_factor`; at target 0 it stays constant). ``False``
+        (default) is ``f = 0``; measured on LazyMAPPO only
     :param n_steps: Decisions per env per rollout; default SB3 PPO's 2048 primitive steps converted to decisions at
         the target, ``round(2048 * (1 - eps))`` (see :func:`~sb3_lazyact.common.semi_mdp.decisions_at_target`), so
         that at eps 0 a LazyPPO collects the rollouts of SB3's default PPO
@@ -302,6 +307,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         lagrangian_scale: str = "reward",
         skip_lr_scale: float = 1.0,
         skip_lr_decay: bool | float = False,
+        lr_decay: bool | float = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -321,6 +327,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
         self.skip_lr_decay = check_skip_lr_decay(skip_lr_decay)
+        self.lr_decay = check_lr_decay("lr_decay", lr_decay, "the learning rate of every parameter")
         check_ppo_arguments(
             learning_rate=learning_rate,
             n_epochs=n_epochs,
