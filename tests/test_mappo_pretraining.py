@@ -281,6 +281,18 @@ def test_without_the_decay_or_at_target_zero_the_skip_head_keeps_its_rate(settin
     assert model.skip_lr_factor == 1.0
 
 
+def drop_saved_attribute(path, attribute: str) -> None:
+    """Rewrite a saved model's zip without one attribute of its ``data``, as a file from before it existed."""
+    with zipfile.ZipFile(path) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    del data[attribute]
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)
+
+
 def test_skip_lr_decay_is_saved_and_a_file_from_before_it_loads_at_a_constant_rate(tmp_path):
     env = lambda: TargetMatchEnv(die_agent=None, max_steps=100)  # noqa: E731
     model = long_episode_model(pretrain_fraction=0.0, skip_lr_decay=False)
@@ -296,14 +308,7 @@ def test_skip_lr_decay_is_saved_and_a_file_from_before_it_loads_at_a_constant_ra
     assert loaded.skip_lr_decay == 1.0 and loaded._skip_lr_decay_start == model._skip_lr_decay_start
     assert 0.0 < loaded.skip_lr_factor == model.skip_lr_factor < 1.0
     assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [g["lr"] for g in model.policy.optimizer.param_groups]
-    with zipfile.ZipFile(path) as archive:
-        entries = {name: archive.read(name) for name in archive.namelist()}
-    data = json.loads(entries["data"])
-    del data["skip_lr_decay"]
-    entries["data"] = json.dumps(data).encode()
-    with zipfile.ZipFile(path, "w") as archive:
-        for name, content in entries.items():
-            archive.writestr(name, content)
+    drop_saved_attribute(path, "skip_lr_decay")
     assert LazyMAPPO.load(path, env).skip_lr_decay == 0.0
 
 
@@ -342,14 +347,7 @@ def test_lr_decay_is_saved_a_file_from_before_it_loads_without_it_and_bad_values
     loaded = LazyMAPPO.load(path, env)
     assert loaded.lr_decay == 1.0 and 0.0 < loaded.lr_factor == model.lr_factor < 1.0
     assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [g["lr"] for g in model.policy.optimizer.param_groups]
-    with zipfile.ZipFile(path) as archive:
-        entries = {name: archive.read(name) for name in archive.namelist()}
-    data = json.loads(entries["data"])
-    del data["lr_decay"]
-    entries["data"] = json.dumps(data).encode()
-    with zipfile.ZipFile(path, "w") as archive:
-        for name, content in entries.items():
-            archive.writestr(name, content)
+    drop_saved_attribute(path, "lr_decay")
     assert LazyMAPPO.load(path, env).lr_decay == 0.0
     for value in ("True", None, 2.0, float("nan")):
         with pytest.raises(ValueError, match=rf"lr_decay must be True, False or a float in \[0, 1\] .*got {value!r}"):
