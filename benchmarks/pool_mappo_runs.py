@@ -86,6 +86,19 @@ def pool_rows(raws: dict[str, dict[str, Any]], models: list[str] | None = None) 
     return rows, settings
 
 
+def only_seeds(rows: list[dict[str, Any]], seeds: list[int]) -> list[dict[str, Any]]:
+    """
+    :param rows: Pooled rows (``pool_rows``)
+    :param seeds: The seeds to keep (e.g. those another pooled result covers, for a comparison on the same seeds)
+    :return: The rows of those seeds
+    :raises ValueError: a seed has no row
+    """
+    absent = sorted(set(seeds) - {int(row["seed"]) for row in rows})
+    if absent:
+        raise ValueError(f"--seeds: no row of seeds {absent} in the results given")
+    return [row for row in rows if int(row["seed"]) in set(seeds)]
+
+
 def paired_differences(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """
     :param rows: Pooled rows (``pool_rows``)
@@ -130,12 +143,19 @@ def paired_differences(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return records
 
 
-def markdown(rows: list[dict[str, Any]], records: list[dict[str, Any]], settings: dict[str, Any], files: list[str]) -> str:
-    """:return: The per-seed table and the paired-difference table"""
+def markdown(
+    rows: list[dict[str, Any]],
+    records: list[dict[str, Any]],
+    settings: dict[str, Any],
+    files: list[str],
+    seeds: list[int] | None = None,
+) -> str:
+    """:return: The per-seed table and the paired-difference table (``seeds``: those ``--seeds`` kept, or None)"""
+    only = "" if seeds is None else f" (seeds {', '.join(map(str, sorted(seeds)))} only)"
     lines = [
         f"simple_spread_v3 N={settings['agents']}, budget {settings['timesteps']} primitive steps per model, "
         f"{settings['det_episodes']} deterministic evaluation episodes per model; the seeds of {', '.join(files)} "
-        "pooled. 'vs MAPPO' is (return - MAPPO's) / |MAPPO's| over the same seeds, + is better; SE is the standard "
+        f"pooled{only}. 'vs MAPPO' is (return - MAPPO's) / |MAPPO's| over the same seeds, + is better; SE is the standard "
         f"error of the mean per-seed difference; the interval is +- {NOISE_FACTOR:g} SE.",
         "",
         "| model | target | seed | det. return | det. skip ratio | alpha |",
@@ -175,11 +195,20 @@ def main() -> None:
         default=None,
         help="pool only these lazy models (e.g. 'LazyMAPPO fine-tuned'; the MAPPO rows always; default: all)",
     )
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="pool only these seeds (default: every seed of the results)",
+    )
     args = parser.parse_args()
     raws = {str(path): json.loads(path.read_text()) for path in args.results}
     rows, settings = pool_rows(raws, args.models)
+    if args.seeds is not None:
+        rows = only_seeds(rows, args.seeds)
     records = paired_differences(rows)
-    text = markdown(rows, records, settings, [path.name for path in args.results])
+    text = markdown(rows, records, settings, [path.name for path in args.results], args.seeds)
     print(text)
     md_path, _ = write_results(
         args.name, text, dict(files=list(raws), settings=settings, rows=rows, paired_differences=records)

@@ -388,6 +388,12 @@ def test_pooled_mappo_runs_pair_each_lazy_seed_with_its_mappo_and_refuse_mismatc
     assert pool_rows({"whole": whole, "recorded": recorded})[1]["lr_decay"] == 0.2
     with pytest.raises(ValueError, match=r"no MAPPO row for seeds \[1\]"):
         paired_differences([row for row in rows if (row["model"], row["seed"]) != ("MAPPO", 1)])
+    # --seeds keeps the rows of the seeds named, and refuses a seed without rows
+    from benchmarks.pool_mappo_runs import only_seeds
+
+    assert {row["seed"] for row in only_seeds(rows, [1])} == {1} and len(only_seeds(rows, [1])) == 2
+    with pytest.raises(ValueError, match=r"--seeds: no row of seeds \[7\]"):
+        only_seeds(rows, [1, 7])
 
 
 def test_pooling_only_the_named_lazy_models_leaves_out_the_rows_of_the_others_before_comparing_them():
