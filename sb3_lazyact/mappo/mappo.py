@@ -409,7 +409,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         multiply): the whole network's last updates are small, so the deployed skip ratio does not drift while the
         multiplier can no longer move it. ``False`` (default) is ``f = 0``; ``True`` is ``f = 1``. Measured with
         ``0.2`` on simple_spread at eps 0.4 (README, "The whole network annealed over the end of the phase"): every
-        deployed ratio in band on N=5 seeds 6-13 and N=3 seeds 2-9, fine-tuned and from scratch, including the
+        deployed ratio in band on N=5 seeds 4-13 and N=3 seeds 2-9, fine-tuned and from scratch, including the
         seeds that the constant rate (N=5 fine-tuned seed 13: 0.412 against 0.365) and ``skip_lr_decay=0.2`` (N=3
         from scratch seed 9: 0.397 against 0.369) missed; not the default until every multi-agent cell is re-run
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
