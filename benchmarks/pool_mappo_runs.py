@@ -93,10 +93,11 @@ def only_seeds(rows: list[dict[str, Any]], seeds: list[int]) -> list[dict[str, A
     :return: The rows of those seeds
     :raises ValueError: a seed has no row
     """
-    absent = sorted(set(seeds) - {int(row["seed"]) for row in rows})
+    kept = set(seeds)
+    absent = sorted(kept - {int(row["seed"]) for row in rows})
     if absent:
         raise ValueError(f"--seeds: no row of seeds {absent} in the results given")
-    return [row for row in rows if int(row["seed"]) in set(seeds)]
+    return [row for row in rows if int(row["seed"]) in kept]
 
 
 def paired_differences(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -401,13 +401,23 @@ class LazyAlgorithmMixin:
         Set the scheduled learning rate times :attr:`lr_factor`, times ``skip_lr_scale`` and :attr:`skip_lr_factor`
         as well for the skip head's parameter group.
         """
-        learning_rate = self.lr_schedule(self._current_progress_remaining) * self.lr_factor  # type: ignore[attr-defined]
-        skip_lr_factor = self.skip_lr_factor
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            learning_rate = self._set_learning_rates(optimizer)
         self.logger.record("train/learning_rate", learning_rate)  # type: ignore[attr-defined]
         if self.skip_lr_decay:
-            self.logger.record("train/skip_lr_factor", skip_lr_factor)  # type: ignore[attr-defined]
-        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
-            set_learning_rate(optimizer, learning_rate, skip_lr_factor)
+            self.logger.record("train/skip_lr_factor", self.skip_lr_factor)  # type: ignore[attr-defined]
+
+    def _set_learning_rates(self, optimizer: th.optim.Optimizer) -> float:
+        """
+        Set the optimiser's rates for the progress now (:func:`set_learning_rate`): the scheduled learning rate times
+        :attr:`lr_factor`, and :attr:`skip_lr_factor` on the skip head's group.
+
+        :param optimizer: The optimiser
+        :return: The learning rate set (before the skip head's scale and factor)
+        """
+        learning_rate = self.lr_schedule(self._current_progress_remaining) * self.lr_factor  # type: ignore[attr-defined]
+        set_learning_rate(optimizer, learning_rate, self.skip_lr_factor)
+        return learning_rate
 
     def _in_pretraining(self) -> bool:
         """:return: Whether an unconstrained pre-training is still to run (LazyMAPPO's ``pretrain_fraction``); no here"""

@@ -26,15 +26,18 @@ def check_choice(name: str, value: Any, choices: Sequence[str]) -> str:
     return value
 
 
-def check_lr_decay(name: str, value: Any, rate: str = "the skip head's learning rate") -> float:
+# What each learning-rate decay anneals, for its error message
+LR_DECAY_RATES = {"skip_lr_decay": "the skip head's learning rate", "lr_decay": "the learning rate of every parameter"}
+
+
+def check_lr_decay(name: str, value: Any) -> float:
     """
     Check a decay fraction (``skip_lr_decay``, ``lr_decay``): the last fraction of the constrained phase over which
     a learning rate falls linearly to 0, a float in ``[0, 1]``; ``False`` is 0 (a constant rate) and ``True`` is 1
     (the whole phase). Strings (``"False"``), None and NaN are refused.
 
-    :param name: Name of the parameter, for the error message
+    :param name: Name of the parameter, a key of ``LR_DECAY_RATES``
     :param value: Value given by the user
-    :param rate: What falls to 0, for the error message
     :return: The fraction as a float
     """
     if isinstance(value, bool | np.bool_):
@@ -43,18 +46,8 @@ def check_lr_decay(name: str, value: Any, rate: str = "the skip head's learning 
         return float(value)
     raise ValueError(
         f"{name} must be True, False or a float in [0, 1] (the last fraction of the constrained phase over "
-        f"which {rate} falls linearly to 0; False is 0, True is 1), got {value!r}"
+        f"which {LR_DECAY_RATES[name]} falls linearly to 0; False is 0, True is 1), got {value!r}"
     )
-
-
-def check_skip_lr_decay(value: Any) -> float:
-    """
-    Check ``skip_lr_decay`` (see :func:`check_lr_decay`).
-
-    :param value: Value given by the user
-    :return: The fraction as a float
-    """
-    return check_lr_decay("skip_lr_decay", value)
 
 
 def check_int_at_least(name: str, value: Any, minimum: int, meaning: str = "") -> int:

@@ -42,7 +42,6 @@ from sb3_lazyact.common.training import (
     LazyAlgorithmMixin,
     legacy_settings,
     on_policy_arguments,
-    set_learning_rate,
     walk_callbacks,
 )
 from sb3_lazyact.common.validation import (
@@ -53,7 +52,6 @@ from sb3_lazyact.common.validation import (
     check_lr_decay,
     check_non_negative_float,
     check_ppo_arguments,
-    check_skip_lr_decay,
 )
 from sb3_lazyact.common.wrappers import check_gamma, check_max_skip, composite_action_space, decode_inner_action
 from sb3_lazyact.mappo.buffers import MAPPODecisionBuffer
@@ -557,8 +555,8 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
-        self.skip_lr_decay = check_skip_lr_decay(skip_lr_decay)
-        self.lr_decay = check_lr_decay("lr_decay", lr_decay, "the learning rate of every parameter")
+        self.skip_lr_decay = check_lr_decay("skip_lr_decay", skip_lr_decay)
+        self.lr_decay = check_lr_decay("lr_decay", lr_decay)
         super().__init__(policy=policy, env=None, **on_policy_arguments(locals()))  # type: ignore[arg-type]
         self._init_lazy_settings(locals())
         # fixed by the first learn() (see pretrain_fraction); the flag is that of the rollout being trained
@@ -1422,11 +1420,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
             model.policy.optimizer.param_groups, (1.0, model.skip_lr_scale), (False, True), strict=True
         ):
             group["lr_scale"], group["skip_head"] = lr_scale, skip_head
-        set_learning_rate(
-            model.policy.optimizer,
-            model.lr_schedule(model._current_progress_remaining) * model.lr_factor,
-            model.skip_lr_factor,
-        )
+        model._set_learning_rates(model.policy.optimizer)
         restore_multiplier_state(
             model.lagrangian_callback,
             saved_state,

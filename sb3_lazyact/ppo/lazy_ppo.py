@@ -76,7 +76,6 @@ from sb3_lazyact.common.validation import (
     check_lazy_settings,
     check_lr_decay,
     check_ppo_arguments,
-    check_skip_lr_decay,
 )
 from sb3_lazyact.common.wrappers import (
     LAZYACT_INFO_KEY,
@@ -326,8 +325,8 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         self.cost_type, self.cost_horizon, self.trainable, self.skip_lr_scale = check_lazy_settings(
             cost_type, cost_horizon, trainable, skip_lr_scale
         )
-        self.skip_lr_decay = check_skip_lr_decay(skip_lr_decay)
-        self.lr_decay = check_lr_decay("lr_decay", lr_decay, "the learning rate of every parameter")
+        self.skip_lr_decay = check_lr_decay("skip_lr_decay", skip_lr_decay)
+        self.lr_decay = check_lr_decay("lr_decay", lr_decay)
         check_ppo_arguments(
             learning_rate=learning_rate,
             n_epochs=n_epochs,
