@@ -222,7 +222,8 @@ def train_lazy_mappo(
 ) -> tuple[LazyMAPPO, list[dict[str, float]], float]:
     """
     LazyMAPPO at ``target_skip_ratio=target`` with every skip and multiplier setting at its default; ``n_steps``
-    (TRAIN_KWARGS', primitive steps) converted to decisions at the target; ``pretrain_fraction=0`` unless overridden.
+    (TRAIN_KWARGS', primitive steps) converted to decisions at the target; ``pretrain_fraction=0`` and
+    ``lr_decay=False`` unless overridden (``learn()`` runs in chunks, one curve point each).
 
     :param env_fn: The env factory
     :param timesteps: Budget, primitive steps
@@ -238,6 +239,8 @@ def train_lazy_mappo(
     # constrained from the first step, as the committed results were trained (before LazyMAPPO's default
     # pre-training, which train_with_curve's learn() in chunks would fix at half the first chunk)
     kwargs.setdefault("pretrain_fraction", 0.0)
+    # and at constant learning rates: learn() in chunks would anneal them over the end of every chunk (lr_decay)
+    kwargs.setdefault("lr_decay", False)
     model = LazyMAPPO("CnnPolicy", env_fn, target_skip_ratio=target, seed=seed, **kwargs)
     curve = train_with_curve(model, timesteps, curve_every)
     return model, curve, time.perf_counter() - start

@@ -478,13 +478,14 @@ def test_the_constraint_moves_the_skip_ratio_from_a_policy_that_skips_nothing():
             seed=0,
             policy_kwargs=dict(initial_no_skip_prob=0.95),
             skip_lr_decay=skip_lr_decay,
+            lr_decay=False,  # the rest of the network at a constant rate: the skip head's decay alone is compared
         )
         model.learn(120)
         assert skip_ratio(model.rollout_buffer.data["primitive_steps"]) < 0.1
         model.learn(120 * 19, reset_num_timesteps=False)
         ratios[target, skip_lr_decay] = skip_ratio(model.rollout_buffer.data["primitive_steps"])
         assert (model.alpha > 1.0) == (target > 0)
-    # at a constant rate the skip head moves furthest; the default decay (a linear fall of its rate to 0 over the
+    # at a constant rate the skip head moves furthest; skip_lr_decay=True (a linear fall of its rate to 0 over the
     # call) halves its total step, and the ratio still moves well above the unconstrained one (measured: 0.33, 0.24
     # and 0.07)
     assert ratios[0.5, False] > 0.3, ratios

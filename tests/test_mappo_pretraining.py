@@ -11,6 +11,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_lazyact import LazyMAPPO
 from sb3_lazyact.common.semi_mdp import rollout_without_skipping
+from sb3_lazyact.mappo.mappo import MAPPO_LR_DECAY
 from tests.test_lazy_ppo import StopAt
 from tests.test_mappo import TargetMatchEnv, force_skip, make_model
 
@@ -248,7 +249,9 @@ class LearningRateLog(BaseCallback):
 
 def test_the_skip_heads_learning_rate_falls_linearly_to_zero_over_the_constrained_phase_of_each_learn_call():
     assert not long_episode_model().skip_lr_decay  # off by default: LazyMAPPO's skip head learns at a constant rate
-    model = long_episode_model(pretrain_fraction=0.25, learning_rate=1e-3, skip_lr_scale=2.0, skip_lr_decay=True)
+    model = long_episode_model(
+        pretrain_fraction=0.25, learning_rate=1e-3, skip_lr_scale=2.0, skip_lr_decay=True, lr_decay=False
+    )
     log = LearningRateLog()
     model.learn(480, callback=log)
     constrained = [row for row in log.rows[1:] if not row[0]]
@@ -272,13 +275,16 @@ def test_the_skip_heads_learning_rate_falls_linearly_to_zero_over_the_constraine
     assert again.rows[1][3] > 0.5 * 2e-3
 
 
-@pytest.mark.parametrize("settings", [dict(), dict(skip_lr_decay=True, target_skip_ratio=0.0)])
-def test_without_the_decay_or_at_target_zero_the_skip_head_keeps_its_rate(settings):
+@pytest.mark.parametrize(
+    "settings",
+    [dict(lr_decay=False), dict(skip_lr_decay=True, lr_decay=True, target_skip_ratio=0.0), dict(target_skip_ratio=0.0)],
+)
+def test_without_a_decay_or_at_target_zero_every_group_keeps_its_rate(settings):
     model = long_episode_model(pretrain_fraction=0.0, learning_rate=1e-3, skip_lr_scale=2.0, **settings)
     log = LearningRateLog()
     model.learn(192, callback=log)
-    assert all(skip == pytest.approx(2e-3) for _, _, _, skip in log.rows)
-    assert model.skip_lr_factor == 1.0
+    assert all(other == pytest.approx(1e-3) and skip == pytest.approx(2e-3) for _, _, other, skip in log.rows)
+    assert model.skip_lr_factor == model.lr_factor == 1.0
 
 
 def drop_saved_attribute(path, attribute: str) -> None:
@@ -319,7 +325,7 @@ def test_a_bad_skip_lr_decay_is_refused_by_name(value):
 
 
 def test_lr_decay_anneals_every_groups_rate_over_the_last_fraction_and_multiplies_with_skip_lr_decay():
-    assert long_episode_model().lr_decay == 0.0  # off by default
+    assert long_episode_model().lr_decay == MAPPO_LR_DECAY == 0.2  # the last fifth by default
     model = long_episode_model(pretrain_fraction=0.25, learning_rate=1e-3, skip_lr_scale=2.0, lr_decay=0.5, skip_lr_decay=True)
     log = LearningRateLog()
     model.learn(480, callback=log)

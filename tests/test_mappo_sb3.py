@@ -99,13 +99,13 @@ def test_checkpoint_callback_progress_bar_tensorboard_and_resume_from_the_checkp
 
 
 def test_learn_resumed_with_reset_num_timesteps_false_is_one_uninterrupted_run():
-    # at a constant skip learning rate (the default): with skip_lr_decay each learn() call anneals the skip head's
-    # rate over its own budget (as an SB3 learning-rate schedule follows each call's progress), so a split run and a
-    # whole one differ by their rates (tests/test_mappo_pretraining.py)
-    split = constrained_model(max_skip=2, seed=3, skip_lr_decay=False)
+    # at constant learning rates (lr_decay=False; skip_lr_decay is off by default): with a decay each learn() call
+    # anneals the rates over the end of its own budget (as an SB3 learning-rate schedule follows each call's
+    # progress), so a split run and a whole one differ by their rates (tests/test_mappo_pretraining.py)
+    split = constrained_model(max_skip=2, seed=3, lr_decay=False)
     split.learn(30)
     split.learn(30, reset_num_timesteps=False)
-    whole = constrained_model(max_skip=2, seed=3, skip_lr_decay=False)
+    whole = constrained_model(max_skip=2, seed=3, lr_decay=False)
     whole.learn(split.num_timesteps)
     assert counters(whole) == counters(split)
     for a, b in zip(whole.policy.parameters(), split.policy.parameters(), strict=True):

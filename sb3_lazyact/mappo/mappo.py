@@ -87,6 +87,10 @@ MAPPO_N_STEPS = 128
 # ... and its epochs per rollout: n_epochs defaults to them converted at the target (epochs_at_target), which keeps
 # the gradient steps per primitive step of a rollout of 1 - eps as many decisions
 MAPPO_N_EPOCHS = 5
+# ... and the last fraction of the constrained phase over which every learning rate falls to 0 (lr_decay): the last
+# updates are small, so the deployed skip ratio is not the draw of one large update's swing (README, "The whole
+# network annealed over the end of the phase")
+MAPPO_LR_DECAY = 0.2
 
 # What a LazyMAPPO zip restores besides the constructor arguments and the weights: the counters and statistics
 RESTORED_STATE = (
@@ -405,11 +409,15 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         last fraction ``f`` of the constrained part of each ``learn()`` call, as ``skip_lr_decay`` anneals the skip
         head's alone (see :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.lr_factor`; the two factors
         multiply): the whole network's last updates are small, so the deployed skip ratio does not drift while the
-        multiplier can no longer move it. ``False`` (default) is ``f = 0``; ``True`` is ``f = 1``. Measured with
-        ``0.2`` on simple_spread at eps 0.4 (README, "The whole network annealed over the end of the phase"): every
-        deployed ratio in band on N=5 seeds 4-13 and N=3 seeds 2-9, fine-tuned and from scratch, including the
-        seeds that the constant rate (N=5 fine-tuned seed 13: 0.412 against 0.365) and ``skip_lr_decay=0.2`` (N=3
-        from scratch seed 9: 0.397 against 0.369) missed; not the default until every multi-agent cell is re-run
+        multiplier can no longer move it. Default ``MAPPO_LR_DECAY`` (``0.2``, the last fifth); ``False`` is
+        ``f = 0`` (constant rates, as before this default); ``True`` is ``f = 1``. Measured on simple_spread (README,
+        "The whole network annealed over the end of the phase"): every deployed ratio in band at eps 0.4 on N=5
+        (14 seeds) and N=3 (11 seeds) and at eps 0.2 on every seed measured, fine-tuned and from scratch, where
+        constant rates missed one row (N=5 fine-tuned seed 13 at eps 0.4: 0.365, here 0.412); at eps 0.4 the return
+        against MAPPO's is -0.5 % / +0.5 % (N=5 fine-tuned / from scratch) and -0.7 % / -1.9 % (N=3), against
+        constant rates' -0.6 % / -0.7 % and +0.9 % / -0.7 %. Like an SB3 schedule it follows each call's progress:
+        ``learn()`` in chunks anneals over the end of every chunk, so pass ``False`` there. At target 0 (a MAPPO) the
+        rates stay constant
     :param n_steps: Decisions per agent of each env copy per rollout; default ``MAPPO_N_STEPS`` (128) primitive steps
         converted to decisions at the target, ``max(1, round(128 * (1 - eps)))`` (see
         :func:`sb3_lazyact.common.semi_mdp.decisions_per_rollout`, the rule of LazyPPO's default), so that a rollout
@@ -473,7 +481,7 @@ class LazyMAPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
         learning_rate: float | Schedule = 5e-4,
         skip_lr_scale: float = 1.0,
         skip_lr_decay: bool | float = False,
-        lr_decay: bool | float = False,
+        lr_decay: bool | float = MAPPO_LR_DECAY,
         n_steps: int | None = None,
         batch_size: int = 256,
         n_epochs: int | None = None,

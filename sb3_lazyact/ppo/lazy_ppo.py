@@ -244,7 +244,7 @@ class LazyPPO(LazyAlgorithmMixin, OnPolicyAlgorithm):
     :param lr_decay: Anneal the learning rate of every parameter (on top of the ``learning_rate`` schedule) over the
         last fraction ``f`` of each ``learn()`` call, as ``skip_lr_decay`` anneals the skip head's (see
         :attr:`~sb3_lazyact.common.training.LazyAlgorithmMixin.lr_factor`; at target 0 it stays constant). ``False``
-        (default) is ``f = 0``; measured on LazyMAPPO only
+        (default) is ``f = 0``; measured on LazyMAPPO only (whose default is ``0.2``)
     :param n_steps: Decisions per env per rollout; default SB3 PPO's 2048 primitive steps converted to decisions at
         the target, ``round(2048 * (1 - eps))`` (see :func:`~sb3_lazyact.common.semi_mdp.decisions_at_target`), so
         that at eps 0 a LazyPPO collects the rollouts of SB3's default PPO
