@@ -148,7 +148,9 @@ def test_load_overrides_the_target_and_keeps_the_saved_multiplier_state(tmp_path
 
 
 def test_load_overrides_step_size_interval_gains_initial_alpha_and_learning_rate(tmp_path):
-    model = trained_model()
+    # at constant rates (lr_decay=False): the default anneals every rate to 0 by the end of the call, whose factor
+    # the loaded model keeps (test_mappo_pretraining.py), which would hide the new learning rate here
+    model = trained_model(lr_decay=False)
     model.save(str(tmp_path / "m.pt"))
     saved = model.lagrangian_callback
     gradient_steps = model._n_gradient_steps
@@ -163,7 +165,7 @@ def test_load_overrides_step_size_interval_gains_initial_alpha_and_learning_rate
     assert not callback.maybe_update(gradient_steps + 1)
     # the skip head at 3 times the new rate, times the decay factor of the saved call (1: a constant rate by default)
     assert [g["lr_scale"] for g in loaded.policy.optimizer.param_groups] == [1.0, 3.0]
-    assert loaded.skip_lr_factor == model.skip_lr_factor
+    assert loaded.skip_lr_factor == model.skip_lr_factor and loaded.lr_factor == model.lr_factor == 1.0
     assert [g["lr"] for g in loaded.policy.optimizer.param_groups] == [2e-4, pytest.approx(6e-4 * model.skip_lr_factor)]
     # another interval: one adjustment at its next multiple (the saved count would mean none for a long time)
     loaded = LazyMAPPO.load(str(tmp_path / "m.pt"), env_fn, alpha_update_interval=2)
